@@ -1,0 +1,22 @@
+# semrecon run: one scene through frames -> poses -> tsdf -> score.
+# Every value can be overridden on the command line, e.g. `semrecon run tsdf.voxel_size=0.04`.
+defaults:
+  - dataset: synthetic
+  - tracker: rgbd_odometry
+  - keyframes: motion
+  - tsdf: default
+  - scoring: default
+  - paths: default
+  - runner: local
+  - experiment: null
+  - _self_
+  - override hydra/help: semrecon
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: ${paths.outputs}/runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
+  sweep:
+    dir: ${paths.outputs}/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
+    subdir: ${hydra:job.num}

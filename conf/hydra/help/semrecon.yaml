@@ -1,0 +1,34 @@
+app_name: semrecon
+header: |
+  semrecon run [OVERRIDES]: one RGB-D scene -> camera poses -> TSDF mesh -> scores, as cached steps.
+  With no overrides it runs the embedded synthetic room (exact ground truth).
+footer: |
+  Examples:
+    semrecon run                                     # synthetic room, default tracker
+    semrecon run tracker=groundtruth tsdf.voxel_size=0.01
+    semrecon run -m tsdf.voxel_size=0.02,0.04        # a sweep (Hydra multirun)
+    semrecon run dataset=redwood dataset.root=../shared/data/augmented_icl_livingroom1/clean_211frames \
+        scoring.reference_trajectory=../shared/data/augmented_icl_livingroom1/clean_211frames/open3d_estimated_trajectory.log
+    semrecon run dataset=scannet dataset.root=/data/scannet dataset.scene=scene0000_00
+  Artifacts live in paths.store (local path or fsspec URL); a rerun reuses every step whose inputs
+  and config subtree are unchanged. Show the composed config with --cfg job.
+template: |
+  ${hydra.help.header}
+  Config groups (choose one with GROUP=OPTION):
+  $APP_CONFIG_GROUPS
+  Groups:
+    dataset    where frames come from: synthetic (default), scannet, rscan, tum, icl_nuim,
+               sevenscenes, redwood, replica (set dataset.root, dataset.scene)
+    tracker    pose estimation: rgbd_odometry (Open3D, frame-to-keyframe), groundtruth, file
+               (import a trajectory: tracker.path=<TUM txt | .log | ScanNet pose/>)
+    keyframes  keyframe selection for the semantic steps: motion, every_n
+    tsdf       TSDF fusion + marching cubes (voxel_size, trunc_voxels, depth_max, ...)
+    scoring    ATE/RPE and reconstruction accuracy/completeness/F-score settings
+    paths      store (artifact root) and outputs (run folders)
+    runner     orchestrator (prefect | none) and progress bars
+    experiment named deltas of the defaults (e.g. experiment=exact)
+    sweep      declared sweeps, run with -m (e.g. -m +sweep=voxel_size)
+
+  == Config ==
+  $CONFIG
+  ${hydra.help.footer}

@@ -1,0 +1,2 @@
+orchestrator: prefect   # prefect | none (plain calls, same steps and cache)
+progress: true

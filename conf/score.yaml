@@ -1,0 +1,19 @@
+# semrecon score: score an external trajectory and/or mesh against a dataset's ground truth.
+#   semrecon score dataset=tum dataset.root=... trajectory=/path/estimate.txt
+#   semrecon score mesh=/path/mesh.ply            (mesh assumed in the ground-truth frame unless
+#                                                  a trajectory is given to align it)
+defaults:
+  - dataset: synthetic
+  - scoring: default
+  - paths: default
+  - runner: local
+  - _self_
+
+trajectory: null   # TUM text, Redwood .log or ScanNet pose/ folder
+mesh: null         # PLY / OBJ in world coordinates
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: ${paths.outputs}/score/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}

@@ -1,0 +1,74 @@
+"""The ``semrecon`` command line: ``semrecon run [overrides]``, ``semrecon score [overrides]``.
+
+Each subcommand is a Hydra app over ``conf/``: overrides, ``--help``, ``-m`` sweeps and
+``--cfg job`` work as in any Hydra program.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_CONF = os.path.join(_ROOT, "conf")
+OmegaConf.register_new_resolver("semrecon_root", lambda: _ROOT, replace=True)
+
+USAGE = """usage: semrecon COMMAND [OVERRIDES]
+
+commands:
+  run     one scene: frames -> poses -> TSDF mesh -> scores (cached steps); --help lists the groups
+  score   score an external trajectory and/or mesh against a dataset's ground truth
+"""
+
+
+def _setup_logging() -> None:
+    logging.basicConfig(format="%(message)s", level=logging.INFO, stream=sys.stdout)
+    logging.getLogger("semrecon").setLevel(logging.INFO)
+
+
+@hydra.main(version_base="1.3", config_path=_CONF, config_name="config")
+def run_app(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    from flows.reconstruct import run_scene, summary_lines
+
+    out = HydraConfig.get().runtime.output_dir
+    metrics = run_scene(cfg, out)
+    for line in summary_lines(metrics, out):
+        print(line, flush=True)
+
+
+@hydra.main(version_base="1.3", config_path=_CONF, config_name="score")
+def score_app(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    from flows.score_external import score_external
+
+    out = HydraConfig.get().runtime.output_dir
+    score_external(cfg, out)
+    print(f"outputs: {out}", flush=True)
+
+
+COMMANDS = {"run": run_app, "score": score_app}
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(USAGE)
+        return
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"semrecon: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
+        raise SystemExit(2)
+    _setup_logging()
+    sys.argv = [f"semrecon {command}", *rest]
+    COMMANDS[command]()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""A run's output folder: ``mesh.ply``, ``trajectory.txt`` (TUM), ``metrics.json``.
+
+Files are written under a temporary name and renamed, so a killed run never leaves a half-written
+output that looks finished.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+from importlib import metadata
+from typing import Any, Mapping
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from flows.steps import SceneContext, StepOutcome
+from flows.store import ArtifactRef
+from tasks.io.trajectory import write_tum_trajectory
+
+_PACKAGES = ("numpy", "open3d-cpu", "torch", "prefect", "hydra-core", "zarr", "pycolmap", "opencv-python-headless", "pandas")
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _atomic_write(path: str, write) -> None:
+    tmp = f"{path}.partial-{os.getpid()}"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def write_mesh_ply(path: str, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """Binary PLY (float xyz, uchar rgb, int vertex_indices), readable by Open3D, MeshLab, ScanNet tools."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)), o3d.utility.Vector3iVector(np.asarray(faces, np.int32))
+    )
+    if colors is not None and len(colors):
+        mesh.vertex_colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64) / 255.0)
+
+    def write(tmp: str) -> None:
+        if not o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False, compressed=False, write_vertex_normals=False):
+            raise OSError(f"could not write mesh {tmp}")
+
+    # Open3D picks the format from the extension: keep .ply at the end of the temporary name.
+    tmp = f"{path[:-4]}.partial-{os.getpid()}.ply"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def git_revision() -> str:
+    try:
+        rev = subprocess.run(["git", "-C", _ROOT, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", _ROOT, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=10)
+        if rev.returncode:
+            return "unknown"
+        return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def provenance(cfg) -> dict[str, Any]:
+    versions = {}
+    for p in _PACKAGES:
+        try:
+            versions[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            versions[p] = None
+    return {
+        "git_revision": git_revision(),
+        "python": platform.python_version(),
+        "packages": versions,
+        "seeds": {"dataset": cfg.dataset.get("seed"), "scoring": cfg.scoring.get("seed")},
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+
+
+def write_run_outputs(
+    ctx: SceneContext, refs: Mapping[str, ArtifactRef], outcomes: Mapping[str, StepOutcome], output_dir: str, wall_seconds: float
+) -> dict[str, Any]:
+    store = ctx.store
+    fr, po, ts, sc = (store.open(refs[k]) for k in ("frames", "poses", "tsdf", "score"))
+    os.makedirs(output_dir, exist_ok=True)
+    write_mesh_ply(os.path.join(output_dir, "mesh.ply"), ts["vertices"][:], ts["faces"][:], ts["colors"][:])
+    _atomic_write(
+        os.path.join(output_dir, "trajectory.txt"),
+        lambda tmp: write_tum_trajectory(tmp, fr["timestamps"][:], po["poses"][:]),
+    )
+    metrics: dict[str, Any] = {
+        "dataset": ctx.dataset,
+        "scene": ctx.scene,
+        "num_frames": int(fr.attrs["num_frames"]),
+        "num_keyframes": int(po["keyframes"].shape[0]),
+        "skipped_frames": len(fr.attrs["skipped_frames"]),
+        "skipped_frame_reasons": fr.attrs["skipped_frames"],
+        "invalid_gt_poses": len(fr.attrs["invalid_gt_poses"]),
+        "tracked_frames": int(po.attrs["tracked_frames"]),
+        "tracking_lost_frames": int(po.attrs["lost_frames"]),
+        "tsdf_integrated_frames": int(ts.attrs["num_integrated"]),
+        "mesh_vertices": int(ts["vertices"].shape[0]),
+        **dict(sc.attrs["metrics"]),
+        "timings_s": {k: round(o.seconds, 3) for k, o in outcomes.items()},
+        "fps": {"tracking": po.attrs.get("fps"), "tsdf": ts.attrs.get("fps")},
+        "steps": {
+            k: {"cached": o.cached, "key": o.ref.key, "uri": o.ref.uri, "compute_seconds": store.open(o.ref).attrs.get("compute_seconds")}
+            for k, o in outcomes.items()
+        },
+        "wall_seconds": round(wall_seconds, 3),
+        "provenance": provenance(ctx.cfg),
+    }
+    _atomic_write(
+        os.path.join(output_dir, "metrics.json"),
+        lambda tmp: open(tmp, "w").write(json.dumps(metrics, indent=2, default=_json_default) + "\n"),
+    )
+    return metrics
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -1,0 +1,106 @@
+"""The ``reconstruct_scene`` Prefect flow: frames -> poses -> tsdf -> score, then the run's outputs.
+
+Tasks pass ``ArtifactRef`` (uri + digest), never arrays. Prefect's own result cache is off: its
+default key holds the run id (no reuse across runs) and would not know when an artifact was
+deleted, so the store decides what is done (``flows.steps.run_step``), whatever Prefect remembers.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+from flows import datasets, outputs
+from flows.steps import STEPS, SceneContext, StepOutcome, run_step
+from flows.store import ArtifactRef, ArtifactStore
+
+log = logging.getLogger("semrecon")
+
+PIPELINE = ("frames", "poses", "tsdf", "score")
+
+StepRunner = Callable[[str, SceneContext, dict[str, ArtifactRef]], StepOutcome]
+
+
+@dataclass
+class RunResult:
+    output_dir: str
+    metrics: dict[str, Any]
+    outcomes: dict[str, StepOutcome] = field(default_factory=dict)
+
+
+def _direct(step_name: str, ctx: SceneContext, upstream: dict[str, ArtifactRef]) -> StepOutcome:
+    return run_step(STEPS[step_name], ctx, upstream)
+
+
+def reconstruct(cfg: DictConfig, output_dir: str, step_runner: StepRunner = _direct) -> RunResult:
+    """Run (or reuse) every step of one scene and write its outputs to ``output_dir``."""
+    t0 = time.perf_counter()
+    ctx = SceneContext(
+        store=ArtifactStore(cfg.paths.store),
+        dataset=str(cfg.dataset.name),
+        scene=datasets.scene_id(cfg.dataset),
+        cfg=cfg,
+        progress=bool(cfg.runner.progress),
+    )
+    outcomes: dict[str, StepOutcome] = {}
+    refs: dict[str, ArtifactRef] = {}
+    for name in PIPELINE:
+        outcome = step_runner(name, ctx, {u: refs[u] for u in STEPS[name].upstream})
+        outcomes[name], refs[name] = outcome, outcome.ref
+    metrics = outputs.write_run_outputs(ctx, refs, outcomes, output_dir, wall_seconds=time.perf_counter() - t0)
+    return RunResult(output_dir, metrics, outcomes)
+
+
+def _prefect_runner() -> StepRunner:
+    from prefect import task
+    from prefect.cache_policies import NO_CACHE
+
+    @task(cache_policy=NO_CACHE, persist_result=False, log_prints=False)
+    def step(step_name: str, ctx: SceneContext, upstream: dict[str, ArtifactRef]) -> StepOutcome:
+        return run_step(STEPS[step_name], ctx, upstream)
+
+    def runner(step_name: str, ctx: SceneContext, upstream: dict[str, ArtifactRef]) -> StepOutcome:
+        return step.with_options(name=step_name, task_run_name=f"{ctx.scene}/{step_name}")(step_name, ctx, upstream)
+
+    return runner
+
+
+def reconstruct_scene_flow():
+    """The Prefect flow object (built lazily so importing this module does not import Prefect)."""
+    from prefect import flow
+
+    @flow(name="reconstruct_scene", persist_result=False, log_prints=False, validate_parameters=False)
+    def reconstruct_scene(cfg: dict, output_dir: str) -> dict:
+        return reconstruct(OmegaConf.create(cfg), output_dir, _prefect_runner()).metrics
+
+    return reconstruct_scene
+
+
+def run_scene(cfg: DictConfig, output_dir: str) -> dict[str, Any]:
+    """Entry point of ``semrecon run``: the flow under Prefect, or plain calls with runner.orchestrator=none."""
+    os.makedirs(output_dir, exist_ok=True)
+    if cfg.runner.orchestrator == "prefect":
+        container = OmegaConf.to_container(cfg, resolve=True)
+        return reconstruct_scene_flow()(container, output_dir)
+    if cfg.runner.orchestrator != "none":
+        raise ValueError(f"runner.orchestrator must be 'prefect' or 'none', got {cfg.runner.orchestrator!r}")
+    return reconstruct(cfg, output_dir).metrics
+
+
+def summary_lines(metrics: dict[str, Any], output_dir: str) -> list[str]:
+    keys = ("num_frames", "num_keyframes", "tracking_lost_frames", "ate_rmse_m", "ate_vs_reference_rmse_m",
+            "recon_accuracy_m", "recon_completeness_m", "recon_fscore")  # fmt: skip
+    shown = {k: metrics[k] for k in keys if metrics.get(k) is not None}
+    steps = ", ".join(f"{k}={'cached' if v['cached'] else 'computed'}" for k, v in metrics["steps"].items())
+    fps = ", ".join(f"{k}={v:.1f}" for k, v in metrics.get("fps", {}).items() if v)
+    return [
+        "metrics: " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in shown.items()}),
+        f"steps: {steps}" + (f"; fps: {fps}" if fps else ""),
+        f"outputs: {output_dir}",
+    ]

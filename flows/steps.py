@@ -1,0 +1,257 @@
+"""The cached steps of a scene: each reads its inputs from the store, calls a pure function from
+``tasks/`` and writes one artifact. ``run_step`` is the one place that decides cached vs computed.
+
+A step declares its name, the VERSION of its task module, the config subtrees it reads and its
+upstream steps; from these and the upstream digests the store derives its cache key. The semantic
+steps (consistent masks, feature pyramid, voxel projection, DoT fusion, decoding) plug in here the
+same way when they land; they are not declared before they are real.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import zarr
+from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
+
+from flows.store import ArtifactRef, ArtifactStore, ArtifactWriter, cache_key
+from flows import datasets
+from tasks import frames as frames_task
+from tasks import keyframes as keyframes_task
+from tasks import scoring as scoring_task
+from tasks import tracking as tracking_task
+from tasks import tsdf_mesh as tsdf_task
+from tasks.camera import PinholeCamera
+
+log = logging.getLogger("semrecon")
+
+
+@dataclass
+class SceneContext:
+    """What every step of one scene run needs besides its inputs."""
+
+    store: ArtifactStore
+    dataset: str
+    scene: str
+    cfg: DictConfig
+    progress: bool = True
+
+    def bar(self, total: int, what: str) -> tqdm:
+        return tqdm(total=total, desc=f"{self.scene} {what}", unit="frame", disable=not self.progress, leave=False)
+
+
+@dataclass(frozen=True)
+class Step:
+    name: str
+    version: str
+    config_keys: tuple[str, ...]
+    upstream: tuple[str, ...]
+    compute: Callable[[SceneContext, Mapping[str, zarr.Group], ArtifactWriter], None] = field(repr=False)
+
+    def config(self, cfg: DictConfig) -> dict[str, Any]:
+        """The config subtrees this step reads (what goes into its cache key)."""
+        return {k: OmegaConf.to_container(OmegaConf.select(cfg, k), resolve=True) for k in self.config_keys}
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    ref: ArtifactRef
+    cached: bool
+    seconds: float
+
+
+def run_step(step: Step, ctx: SceneContext, upstream: Mapping[str, ArtifactRef]) -> StepOutcome:
+    """Reuse the step's complete artifact if the store has it, else compute and commit it."""
+    t0 = time.perf_counter()
+    key = cache_key(step.name, step.version, step.config(ctx.cfg), {n: upstream[n].digest for n in step.upstream})
+    ref = ctx.store.lookup(ctx.dataset, ctx.scene, step.name, key)
+    if ref is not None:
+        log.info("[%s] %-6s cached   (%s)", ctx.scene, step.name, key)
+        return StepOutcome(ref, True, time.perf_counter() - t0)
+    inputs = {n: ctx.store.open(upstream[n]) for n in step.upstream}
+    with ctx.store.writer(ctx.dataset, ctx.scene, step.name, key) as w:
+        step.compute(ctx, inputs, w)
+        w.attrs["compute_seconds"] = round(time.perf_counter() - t0, 3)
+    seconds = time.perf_counter() - t0
+    log.info("[%s] %-6s computed in %.1f s (%s)", ctx.scene, step.name, seconds, key)
+    return StepOutcome(w.ref, False, seconds)  # type: ignore[attr-defined]
+
+
+# -- frames ---------------------------------------------------------------------------------------
+def compute_frames(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
+    seq = datasets.open_dataset_sequence(ctx.cfg.dataset)
+    n = len(seq)
+    if n == 0:
+        raise ValueError(f"{seq.dataset}/{seq.name}: the sequence is empty ({seq.source})")
+    cam = seq.depth_camera
+    h, wd = cam.height, cam.width
+    w.create("color", (n, h, wd, 3), np.uint8)
+    w.create("depth", (n, h, wd), np.float32)
+    if seq.has_labels:
+        w.create("labels", (n, h, wd), np.uint16)
+        w.create("instances", (n, h, wd), np.int32)
+    valid = np.zeros(n, bool)
+    gt_poses = np.full((n, 4, 4), np.nan)
+    skipped: list[dict] = []
+    invalid_gt: list[dict] = []
+    on_bad = ctx.cfg.dataset.get("on_bad_frame", "error")
+    with ctx.bar(n, "frames") as bar:
+        for i in range(n):
+            bar.update(1)
+            try:
+                frame = seq[i]
+                checked = frames_task.check_frame(seq, frame)
+            except (ValueError, FileNotFoundError, OSError) as e:
+                if on_bad != "skip":
+                    raise
+                log.warning("[%s] skipping frame %d: %s", ctx.scene, i, e)
+                skipped.append({"frame": i, "reason": str(e)})
+                continue
+            if checked.problem:
+                log.warning("[%s] skipping frame %d (%s): %s", ctx.scene, i, frame.source, checked.problem)
+                skipped.append({"frame": i, "reason": f"{frame.source}: {checked.problem}"})
+                continue
+            if checked.gt_pose_problem and seq.has_poses:
+                invalid_gt.append({"frame": i, "reason": checked.gt_pose_problem})
+            valid[i] = True
+            gt_poses[i] = checked.gt_pose
+            w.append("color", i, checked.color)
+            w.append("depth", i, checked.depth)
+            if seq.has_labels and checked.labels is not None:
+                w.append("labels", i, checked.labels)
+                w.append("instances", i, checked.instances if checked.instances is not None else 0)
+    if not valid.any():
+        raise ValueError(f"{seq.dataset}/{seq.name}: no usable frame among {n} ({skipped[:3]} ...)")
+    w.put("valid", valid)
+    w.put("timestamps", np.asarray(seq.timestamps, dtype=np.float64))
+    w.put("gt_poses", gt_poses)
+    gt = seq.ground_truth()
+    if gt is not None:
+        w.put("gt_vertices", np.asarray(gt.vertices, dtype=np.float64))
+        w.put("gt_faces", np.asarray(gt.faces, dtype=np.int64).reshape(-1, 3))
+        if gt.vertex_labels is not None:
+            w.put("gt_vertex_labels", np.asarray(gt.vertex_labels, dtype=np.uint16))
+        if gt.vertex_instances is not None:
+            w.put("gt_vertex_instances", np.asarray(gt.vertex_instances, dtype=np.int32))
+    w.attrs.update(
+        camera=cam.to_dict(),
+        dataset=seq.dataset,
+        scene=seq.name,
+        source=seq.source,
+        num_frames=n,
+        has_gt_poses=bool(seq.has_poses and np.isfinite(gt_poses).all(axis=(1, 2)).any()),
+        has_labels=bool(seq.has_labels),
+        has_gt_mesh=gt is not None,
+        skipped_frames=skipped,
+        invalid_gt_poses=invalid_gt,
+    )
+
+
+def read_camera(frames: zarr.Group) -> PinholeCamera:
+    return PinholeCamera.from_dict(frames.attrs["camera"])
+
+
+# -- poses ----------------------------------------------------------------------------------------
+def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
+    fr = inputs["frames"]
+    tcfg = ctx.cfg.tracker
+    valid = fr["valid"][:]
+    n = len(valid)
+    t0 = time.perf_counter()
+    lost = np.zeros(n, bool)
+    if tcfg.method == "groundtruth":
+        if not fr.attrs["has_gt_poses"]:
+            raise ValueError(f"tracker=groundtruth: {ctx.dataset}/{ctx.scene} has no ground-truth poses")
+        poses = np.where(valid[:, None, None], fr["gt_poses"][:], np.nan)
+    elif tcfg.method == "file":
+        from tasks.io.trajectory import read_trajectory
+
+        stamps, file_poses = read_trajectory(tcfg.path)
+        poses, _ = tracking_task.poses_from_trajectory(
+            fr["timestamps"][:], stamps, file_poses, tcfg.max_difference_s, source=str(tcfg.path)
+        )
+        poses[~valid] = np.nan
+    elif tcfg.method == "rgbd_odometry":
+        params = tracking_task.OdometryParams(**{k: v for k, v in OmegaConf.to_container(tcfg.odometry).items()})
+        frames_iter = ((bool(valid[i]), fr["color"][i], fr["depth"][i]) for i in range(n))
+        with ctx.bar(n, "tracking") as bar:
+            res = tracking_task.track_rgbd_odometry(frames_iter, n, read_camera(fr), params, progress=bar.update)
+        poses, lost = res.poses, res.lost
+        w.put("fitness", res.fitness.astype(np.float32))
+        w.put("frame_seconds", res.seconds.astype(np.float32))
+    else:
+        raise ValueError(f"tracker.method must be rgbd_odometry, groundtruth or file, got {tcfg.method!r}")
+    seconds = time.perf_counter() - t0
+    k = ctx.cfg.keyframes
+    keys = keyframes_task.select_keyframes(poses, k.mode, k.every_n, k.min_translation_m, k.min_rotation_deg)
+    w.put("poses", poses)
+    w.put("lost", lost)
+    w.put("keyframes", keys)
+    tracked = int(np.all(np.isfinite(poses.reshape(n, -1)), axis=1).sum())
+    w.attrs.update(
+        method=str(tcfg.method),
+        tracking_seconds=seconds,
+        tracked_frames=tracked,
+        lost_frames=int(lost.sum()),
+        fps=(tracked / seconds) if seconds > 0 else None,
+    )
+
+
+# -- tsdf -----------------------------------------------------------------------------------------
+def compute_tsdf(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
+    fr, po = inputs["frames"], inputs["poses"]
+    poses = po["poses"][:]
+    n = len(poses)
+    params = tsdf_task.TSDFParams(**OmegaConf.to_container(ctx.cfg.tsdf))
+    frames_iter = (
+        (poses[i], fr["color"][i], fr["depth"][i]) if np.all(np.isfinite(poses[i])) else (poses[i], None, None)
+        for i in range(n)
+    )
+    with ctx.bar(n, "tsdf") as bar:
+        res = tsdf_task.fuse_tsdf(frames_iter, read_camera(fr), params, progress=bar.update)
+    m = res.mesh
+    w.put("vertices", m.vertices)
+    w.put("faces", m.faces)
+    w.put("colors", m.colors)
+    w.put("normals", m.normals)
+    w.attrs.update(
+        num_integrated=res.num_integrated,
+        integrate_seconds=res.integrate_seconds,
+        extract_seconds=res.extract_seconds,
+        fps=res.num_integrated / res.integrate_seconds if res.integrate_seconds > 0 else None,
+    )
+
+
+# -- score ----------------------------------------------------------------------------------------
+def compute_score(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
+    fr, po, ts = inputs["frames"], inputs["poses"], inputs["tsdf"]
+    has_mesh = "gt_vertices" in fr
+    arrays = scoring_task.SceneArrays(
+        camera=read_camera(fr),
+        timestamps=fr["timestamps"][:],
+        valid=fr["valid"][:],
+        gt_poses=fr["gt_poses"][:],
+        est_poses=po["poses"][:],
+        depth=lambda i: fr["depth"][i],
+        rec_vertices=ts["vertices"][:],
+        rec_faces=ts["faces"][:],
+        gt_vertices=fr["gt_vertices"][:] if has_mesh else None,
+        gt_faces=fr["gt_faces"][:] if has_mesh else None,
+    )
+    w.attrs["metrics"] = scoring_task.score_scene(arrays, OmegaConf.to_container(ctx.cfg.scoring, resolve=True))
+
+
+STEPS: dict[str, Step] = {
+    s.name: s
+    for s in (
+        Step("frames", frames_task.VERSION, ("dataset",), (), compute_frames),
+        Step("poses", f"{tracking_task.VERSION}.{keyframes_task.VERSION}", ("tracker", "keyframes"), ("frames",), compute_poses),
+        Step("tsdf", tsdf_task.VERSION, ("tsdf",), ("frames", "poses"), compute_tsdf),
+        Step("score", scoring_task.VERSION, ("scoring",), ("frames", "poses", "tsdf"), compute_score),
+    )
+}

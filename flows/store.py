@@ -1,0 +1,271 @@
+"""The artifact store: the one catalog of what semrecon has computed, and the source of truth for caching.
+
+Layout: ``<root>/<dataset>/<scene>/<step>/<key>.zarr`` (Zarr v3 groups), ``root`` a local path or any
+fsspec URL (``s3://bucket/semrecon``, ``memory://...``).
+
+* The cache ``key`` of an artifact is a hash of (step name, step VERSION, the config subtree the step
+  reads, the digests of its upstream artifacts): change one step's parameter and only that step and
+  what depends on it get new keys.
+* An artifact's ``digest`` is a hash of its content (array bytes, shapes, dtypes and attributes),
+  computed while it is written. Downstream keys use digests, so a recomputed upstream that gives
+  the same bytes keeps its downstream valid.
+* Completion protocol: on local disk an artifact is written under a temporary name and renamed into
+  place when fully written (rename is atomic on POSIX). On object stores, which cannot rename, it is
+  written in place and ``attrs["complete"]`` is set last. Either way only groups with
+  ``attrs["complete"] == True`` count as done; anything else is a crashed writer's leftover, which
+  ``lookup`` ignores and the next writer replaces.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from typing import Any, Iterator, Mapping
+
+import fsspec
+import numpy as np
+import zarr
+from zarr.storage import FsspecStore, LocalStore
+
+FORMAT_VERSION = 1  # bump when the layout of the store itself changes
+_TMP_MARK = ".partial-"
+
+
+@dataclass(frozen=True)
+class ArtifactRef:
+    """A small reference to a complete artifact: what tasks pass around instead of arrays."""
+
+    dataset: str
+    scene: str
+    step: str
+    key: str
+    uri: str
+    digest: str
+
+
+def cache_key(step: str, version: str, config: Any, upstream: Mapping[str, str]) -> str:
+    """Hash of (step, VERSION, config subtree, upstream digests): 20 hex characters."""
+    payload = {"format": FORMAT_VERSION, "step": step, "version": version, "config": config, "upstream": dict(upstream)}
+    text = json.dumps(payload, sort_keys=True, default=_json_default)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"cannot hash config value of type {type(o).__name__}: {o!r}")
+
+
+class _Digest:
+    """Incremental content hash of an artifact (blake2b, order-independent across arrays)."""
+
+    def __init__(self) -> None:
+        self._parts: dict[str, "hashlib._Hash"] = {}
+
+    def update(self, name: str, data: np.ndarray) -> None:
+        h = self._parts.setdefault(name, hashlib.blake2b(digest_size=16))
+        data = np.ascontiguousarray(data)
+        h.update(f"{data.dtype.str}{data.shape}".encode())
+        h.update(data.tobytes())
+
+    def finish(self, attrs: Mapping[str, Any]) -> str:
+        h = hashlib.blake2b(digest_size=16)
+        for name in sorted(self._parts):
+            h.update(name.encode())
+            h.update(self._parts[name].digest())
+        h.update(json.dumps(attrs, sort_keys=True, default=_json_default).encode())
+        return h.hexdigest()
+
+
+class ArtifactWriter:
+    """Writes one artifact's arrays; use through ``ArtifactStore.writer`` (a context manager).
+
+    ``put(name, array)`` writes a whole array; ``create(name, shape, dtype)`` then ``append(name, i,
+    value)`` streams an array along its first axis (frames), so a step never holds all frames.
+    """
+
+    def __init__(self, group: zarr.Group) -> None:
+        self.group = group
+        self.attrs: dict[str, Any] = {}
+        self.ref: ArtifactRef | None = None  # set when the transaction commits
+        self._digest = _Digest()
+        self._streams: dict[str, zarr.Array] = {}
+
+    def put(self, name: str, data: np.ndarray, chunks: tuple[int, ...] | None = None) -> None:
+        data = np.asarray(data)
+        arr = self.group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks or "auto")
+        if data.size:
+            arr[...] = data
+        self._digest.update(name, data)
+
+    def create(self, name: str, shape: tuple[int, ...], dtype: Any, fill_value: Any = 0) -> None:
+        """An array streamed one row (frame) at a time along axis 0; rows never written keep fill_value."""
+        chunks = (1,) + tuple(shape[1:])
+        self._streams[name] = self.group.create_array(
+            name, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value
+        )
+
+    def append(self, name: str, index: int, value: np.ndarray) -> None:
+        arr = self._streams[name]
+        value = np.asarray(value, dtype=arr.dtype)
+        arr[index] = value
+        self._digest.update(f"{name}[{index}]", value)
+
+    def finish(self) -> str:
+        return self._digest.finish(self.attrs)
+
+
+class ArtifactStore:
+    """Named, content-addressed Zarr artifacts under one root (a local path or an fsspec URL)."""
+
+    def __init__(self, root: str) -> None:
+        self.root = str(root)
+        self.fs, self._base = fsspec.core.url_to_fs(self.root)
+        self.local = "file" in _protocols(self.fs)
+        if self.local:
+            self._base = os.path.abspath(self._base)
+
+    # -- naming ---------------------------------------------------------------------------------
+    def path(self, dataset: str, scene: str, step: str, key: str) -> str:
+        return f"{self._base}/{dataset}/{scene}/{step}/{key}.zarr"
+
+    def _zarr_store(self, path: str, read_only: bool):
+        if self.local:
+            return LocalStore(path, read_only=read_only)
+        return FsspecStore(_async_fs(self.fs), path=path, read_only=read_only)
+
+    def uri(self, path: str) -> str:
+        return path if self.local else self.fs.unstrip_protocol(path)
+
+    # -- reading --------------------------------------------------------------------------------
+    def lookup(self, dataset: str, scene: str, step: str, key: str) -> ArtifactRef | None:
+        """The complete artifact with this key, or None (absent, or a crashed writer's leftover)."""
+        path = self.path(dataset, scene, step, key)
+        if not self.fs.exists(path):
+            return None
+        try:
+            attrs = zarr.open_group(self._zarr_store(path, True), mode="r").attrs
+        except Exception:  # an unreadable group is a leftover, never an artifact
+            return None
+        if attrs.get("complete") is not True:
+            return None
+        return ArtifactRef(dataset, scene, step, key, self.uri(path), str(attrs["digest"]))
+
+    def open(self, ref: ArtifactRef) -> zarr.Group:
+        """The artifact's Zarr group, read-only."""
+        path = self.path(ref.dataset, ref.scene, ref.step, ref.key)
+        group = zarr.open_group(self._zarr_store(path, True), mode="r")
+        if group.attrs.get("complete") is not True:
+            raise FileNotFoundError(f"artifact {ref.uri} is not complete")
+        return group
+
+    def list(self, dataset: str | None = None, scene: str | None = None, step: str | None = None) -> list[ArtifactRef]:
+        """Complete artifacts matching the given names (None = any), sorted by path."""
+        pattern = "/".join([self._base, dataset or "*", scene or "*", step or "*", "*.zarr"])
+        refs = []
+        for path in sorted(self.fs.glob(pattern)):
+            parts = path.rstrip("/").split("/")
+            if _TMP_MARK in parts[-1]:
+                continue
+            ref = self.lookup(parts[-4], parts[-3], parts[-2], parts[-1][: -len(".zarr")])
+            if ref is not None:
+                refs.append(ref)
+        return refs
+
+    # -- writing --------------------------------------------------------------------------------
+    def writer(self, dataset: str, scene: str, step: str, key: str) -> "_WriteTransaction":
+        """Context manager yielding an ``ArtifactWriter``; on normal exit the artifact is committed
+        (and ``tx.ref`` set), on an exception nothing is left that counts as complete."""
+        return _WriteTransaction(self, dataset, scene, step, key)
+
+    def write(self, dataset: str, scene: str, step: str, key: str, arrays: Mapping[str, np.ndarray], attrs: Mapping[str, Any]) -> ArtifactRef:
+        with self.writer(dataset, scene, step, key) as w:
+            for name, data in arrays.items():
+                w.put(name, data)
+            w.attrs.update(attrs)
+        return w.ref
+
+    def remove_leftovers(self, dataset: str | None = None, scene: str | None = None) -> list[str]:
+        """Delete temporary and incomplete artifact folders (crashed writers). Returns their paths."""
+        pattern = "/".join([self._base, dataset or "*", scene or "*", "*", "*.zarr*"])
+        removed = []
+        for path in self.fs.glob(pattern):
+            name = path.rstrip("/").split("/")[-1]
+            parts = path.rstrip("/").split("/")
+            if _TMP_MARK in name or self.lookup(parts[-4], parts[-3], parts[-2], name[: -len(".zarr")]) is None:
+                self.fs.rm(path, recursive=True)
+                removed.append(path)
+        return removed
+
+
+class _WriteTransaction:
+    def __init__(self, store: ArtifactStore, dataset: str, scene: str, step: str, key: str) -> None:
+        self.store, self.names = store, (dataset, scene, step, key)
+        self.final = store.path(dataset, scene, step, key)
+        self.ref: ArtifactRef | None = None
+        # Local disk: write beside the final name, rename at the end. Object store: write in place.
+        self.tmp = f"{self.final}{_TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}" if store.local else self.final
+
+    def __enter__(self) -> ArtifactWriter:
+        if not self.store.local and self.store.fs.exists(self.final):
+            self.store.fs.rm(self.final, recursive=True)  # an incomplete leftover: lookup said so
+        group = zarr.open_group(self.store._zarr_store(self.tmp, False), mode="w")
+        group.attrs["complete"] = False
+        self.writer = ArtifactWriter(group)
+        return self.writer
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            if self.store.local:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+            return
+        attrs = dict(self.writer.attrs)
+        digest = self.writer.finish()
+        self.writer.group.attrs.update({**attrs, "digest": digest, "step": self.names[2], "key": self.names[3]})
+        if self.store.local:
+            self.writer.group.attrs["complete"] = True
+            try:
+                os.makedirs(os.path.dirname(self.final), exist_ok=True)
+                if os.path.exists(self.final):
+                    # A leftover or a concurrent writer's result: a complete one wins, else replace.
+                    if self.store.lookup(*self.names) is not None:
+                        shutil.rmtree(self.tmp, ignore_errors=True)
+                        self.ref = self.writer.ref = self.store.lookup(*self.names)
+                        return
+                    shutil.rmtree(self.final, ignore_errors=True)
+                os.rename(self.tmp, self.final)
+            except BaseException:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                raise
+        else:
+            self.writer.group.attrs["complete"] = True  # last write: the commit point
+        self.ref = self.writer.ref = self.store.lookup(*self.names)
+        if self.ref is None:
+            raise RuntimeError(f"artifact {self.final} was written but does not read back as complete")
+
+
+def _protocols(fs: fsspec.AbstractFileSystem) -> tuple[str, ...]:
+    p = fs.protocol
+    return (p,) if isinstance(p, str) else tuple(p)
+
+
+def _async_fs(fs: fsspec.AbstractFileSystem):
+    if getattr(fs, "async_impl", False):
+        return fs
+    from fsspec.implementations.asyn_wrapper import AsyncFileSystemWrapper
+
+    return AsyncFileSystemWrapper(fs, asynchronous=True)
+
+
+def iter_rows(array: zarr.Array, indices: Iterator[int] | None = None) -> Iterator[np.ndarray]:
+    """Rows (frames) of a Zarr array one at a time, so a step streams instead of loading all."""
+    for i in indices if indices is not None else range(array.shape[0]):
+        yield array[i]

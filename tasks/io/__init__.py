@@ -1,0 +1,1 @@
+"""Dataset readers: one module per official layout, each returning a ``tasks.sequence.RGBDSequence``."""

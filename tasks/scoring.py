@@ -1,0 +1,111 @@
+"""Scoring step: trajectory error (ATE / RPE, TUM conventions) and reconstruction error against the
+ground-truth mesh, for one scene. Which figures appear depends on what ground truth exists:
+
+* ground-truth poses -> ``ate_rmse_m``, ``rpe_trans_rmse_m``, ``rpe_rot_rmse_deg``;
+* a named reference trajectory (a peer's output, not ground truth) -> ``ate_vs_reference_rmse_m``;
+* a ground-truth mesh (and poses to tell which part of it was observed) -> ``recon_accuracy_m``,
+  ``recon_completeness_m``, ``recon_precision``, ``recon_recall``, ``recon_fscore``.
+
+With tracked poses the reconstruction lives in the tracker's world frame (its first frame); it is
+brought into the ground-truth frame by the SE(3) alignment that the ATE computes, as the TUM
+benchmark aligns trajectories.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from tasks import mesh_metrics, trajectory_metrics
+from tasks.camera import PinholeCamera, transform
+
+VERSION = "1"
+
+
+@dataclass
+class SceneArrays:
+    """The inputs of the score step. ``depth(i)`` loads frame i's depth (metres) on demand."""
+
+    camera: PinholeCamera
+    timestamps: np.ndarray  # (N,)
+    valid: np.ndarray  # (N,) bool
+    gt_poses: np.ndarray  # (N, 4, 4), NaN where unknown
+    est_poses: np.ndarray  # (N, 4, 4), NaN where untracked
+    depth: Callable[[int], np.ndarray]
+    rec_vertices: np.ndarray
+    rec_faces: np.ndarray
+    gt_vertices: Optional[np.ndarray] = None
+    gt_faces: Optional[np.ndarray] = None
+
+
+def _finite(poses: np.ndarray) -> np.ndarray:
+    return np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1)
+
+
+def score_scene(s: SceneArrays, cfg: dict[str, Any]) -> dict[str, Any]:
+    """Metrics of one scene as a flat dict of JSON-able values (metres, degrees, shares)."""
+    out: dict[str, Any] = {}
+    both = _finite(s.gt_poses) & _finite(s.est_poses)
+    alignment = np.eye(4)
+    if both.sum() >= 2:
+        ate = trajectory_metrics.absolute_trajectory_error(s.est_poses[both], s.gt_poses[both], align=True)
+        rpe = trajectory_metrics.relative_pose_error(s.est_poses[both], s.gt_poses[both], delta=int(cfg["rpe_delta_frames"]))
+        alignment = np.asarray(ate.alignment)
+        out.update(
+            ate_rmse_m=float(ate.rmse),
+            ate_mean_m=float(ate.mean),
+            ate_median_m=float(ate.median),
+            ate_max_m=float(ate.max),
+            rpe_trans_rmse_m=float(rpe.trans_rmse),
+            rpe_rot_rmse_deg=float(rpe.rot_rmse),
+            trajectory_pairs=int(both.sum()),
+        )
+    if cfg.get("reference_trajectory"):
+        from tasks.io.trajectory import read_trajectory
+
+        ref_stamps, ref_poses = read_trajectory(cfg["reference_trajectory"])
+        tracked = _finite(s.est_poses)
+        if ref_stamps is None:  # index-aligned formats (.log, pose/ folders)
+            if len(ref_poses) != len(s.est_poses):
+                raise ValueError(
+                    f"{cfg['reference_trajectory']}: {len(ref_poses)} poses for {len(s.est_poses)} frames"
+                )
+            ref_stamps = s.timestamps
+        r = trajectory_metrics.score_trajectory(
+            s.timestamps[tracked], s.est_poses[tracked], ref_stamps, ref_poses, max_difference=float(cfg["max_difference_s"])
+        )
+        out.update(
+            ate_vs_reference_rmse_m=float(r["ate_rmse_m"]),
+            rpe_vs_reference_trans_rmse_m=float(r["rpe_trans_rmse_m"]),
+            reference_trajectory=str(cfg["reference_trajectory"]),
+            reference_pairs=int(r["num_associated"]),
+        )
+    if s.gt_vertices is not None and s.gt_faces is not None and len(s.gt_faces):
+        gt_known = _finite(s.gt_poses) & s.valid
+        if not gt_known.any():
+            out["recon_note"] = "no ground-truth poses: cannot tell which ground-truth surface was observed"
+            return out
+        if both.sum() < 3:
+            out["recon_note"] = "too few poses to align the reconstruction with the ground truth"
+            return out
+        rec = transform(alignment, s.rec_vertices.astype(np.float64))
+        points, _ = mesh_metrics.sample_surface(s.gt_vertices, s.gt_faces, float(cfg["gt_density_per_m2"]), int(cfg["seed"]))
+        idx = np.flatnonzero(gt_known)[:: max(1, int(cfg["visibility_frame_stride"]))]
+        observed = mesh_metrics.observed_mask(
+            points, s.gt_poses[idx], (s.depth(int(i)) for i in idx), s.camera, float(cfg["visibility_tolerance_m"])
+        )
+        r = mesh_metrics.reconstruction_metrics(
+            rec, s.rec_faces, s.gt_vertices, s.gt_faces, points[observed], threshold_m=float(cfg["threshold_m"])
+        )
+        out.update(
+            recon_accuracy_m=float(r.accuracy_m),
+            recon_completeness_m=float(r.completeness_m),
+            recon_precision=float(r.precision),
+            recon_recall=float(r.recall),
+            recon_fscore=float(r.fscore),
+            recon_threshold_m=float(cfg["threshold_m"]),
+            gt_observed_share=float(observed.mean()) if len(observed) else 0.0,
+        )
+    return out

@@ -1,0 +1,92 @@
+"""The artifact store: cache keys, the completion protocol, listing, and fsspec roots."""
+
+import os
+
+import numpy as np
+import pytest
+
+from flows.store import ArtifactStore, cache_key
+
+
+def test_cache_key_depends_on_step_version_config_and_upstream_only():
+    base = cache_key("tsdf", "1", {"tsdf": {"voxel_size": 0.02}}, {"frames": "abc", "poses": "def"})
+    assert base == cache_key("tsdf", "1", {"tsdf": {"voxel_size": 0.02}}, {"poses": "def", "frames": "abc"})
+    assert base != cache_key("tsdf", "2", {"tsdf": {"voxel_size": 0.02}}, {"frames": "abc", "poses": "def"})
+    assert base != cache_key("tsdf", "1", {"tsdf": {"voxel_size": 0.04}}, {"frames": "abc", "poses": "def"})
+    assert base != cache_key("tsdf", "1", {"tsdf": {"voxel_size": 0.02}}, {"frames": "abc", "poses": "xyz"})
+    assert base != cache_key("mesh", "1", {"tsdf": {"voxel_size": 0.02}}, {"frames": "abc", "poses": "def"})
+
+
+def test_config_key_order_does_not_change_the_key():
+    assert cache_key("s", "1", {"a": 1, "b": 2}, {}) == cache_key("s", "1", {"b": 2, "a": 1}, {})
+
+
+def test_written_artifact_reads_back_with_its_arrays_attrs_and_digest(tmp_path):
+    store = ArtifactStore(str(tmp_path))
+    ref = store.write("synthetic", "room0000", "poses", "k1", {"poses": np.eye(4)[None]}, {"fps": 30.0})
+    assert ref.uri == os.path.join(str(tmp_path), "synthetic/room0000/poses/k1.zarr")
+    g = store.open(ref)
+    np.testing.assert_array_equal(g["poses"][:], np.eye(4)[None])
+    assert g.attrs["fps"] == 30.0 and g.attrs["complete"] is True
+    assert store.lookup("synthetic", "room0000", "poses", "k1") == ref
+
+
+def test_digest_is_the_content_not_the_key(tmp_path):
+    store = ArtifactStore(str(tmp_path))
+    a = store.write("d", "s", "step", "k1", {"x": np.arange(5)}, {"n": 1})
+    b = store.write("d", "s", "step", "k2", {"x": np.arange(5)}, {"n": 1})
+    c = store.write("d", "s", "step", "k3", {"x": np.arange(6)}, {"n": 1})
+    d = store.write("d", "s", "step", "k4", {"x": np.arange(5)}, {"n": 2})
+    assert a.digest == b.digest
+    assert len({a.digest, c.digest, d.digest}) == 3
+
+
+def test_streamed_rows_equal_whole_array(tmp_path):
+    store = ArtifactStore(str(tmp_path))
+    frames = np.random.default_rng(0).integers(0, 255, (3, 4, 5, 3), dtype=np.uint8)
+    with store.writer("d", "s", "frames", "k") as w:
+        w.create("color", frames.shape, np.uint8)
+        for i, f in enumerate(frames):
+            w.append("color", i, f)
+    np.testing.assert_array_equal(store.open(w.ref)["color"][:], frames)
+
+
+def test_a_writer_that_fails_leaves_nothing_that_counts_as_done(tmp_path):
+    store = ArtifactStore(str(tmp_path))
+    with pytest.raises(RuntimeError):
+        with store.writer("d", "s", "step", "k") as w:
+            w.put("x", np.arange(3))
+            raise RuntimeError("killed mid-step")
+    assert store.lookup("d", "s", "step", "k") is None
+    assert store.list() == []
+    assert not any(p.name.startswith("k.zarr") for p in (tmp_path / "d/s/step").glob("*"))
+
+
+def test_a_crashed_writers_leftover_is_ignored_then_replaced(tmp_path):
+    store = ArtifactStore(str(tmp_path))
+    # What SIGKILL leaves: an incomplete group under the final name and a temporary folder.
+    leftover = tmp_path / "d/s/step/k.zarr"
+    leftover.mkdir(parents=True)
+    (leftover / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group", "attributes": {"complete": false}}')
+    (tmp_path / "d/s/step/k.zarr.partial-123-abcd").mkdir()
+    assert store.lookup("d", "s", "step", "k") is None
+    ref = store.write("d", "s", "step", "k", {"x": np.arange(3)}, {})
+    assert store.lookup("d", "s", "step", "k") == ref
+    assert sorted(store.remove_leftovers()) == [str(tmp_path / "d/s/step/k.zarr.partial-123-abcd")]
+
+
+def test_list_filters_by_dataset_scene_and_step(tmp_path):
+    store = ArtifactStore(str(tmp_path))
+    store.write("synthetic", "room0000", "poses", "a", {"x": np.zeros(1)}, {})
+    store.write("synthetic", "room0001", "poses", "b", {"x": np.zeros(1)}, {})
+    store.write("synthetic", "room0001", "tsdf", "c", {"x": np.zeros(1)}, {})
+    assert [r.key for r in store.list(step="poses")] == ["a", "b"]
+    assert [r.key for r in store.list(scene="room0001")] == ["b", "c"]
+
+
+def test_an_fsspec_url_works_as_root():
+    store = ArtifactStore("memory://semrecon-test-store")
+    ref = store.write("d", "s", "step", "k", {"x": np.arange(4)}, {"a": 1})
+    assert ref.uri.startswith("memory://")
+    np.testing.assert_array_equal(store.open(ref)["x"][:], np.arange(4))
+    assert store.list() == [ref]
