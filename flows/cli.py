@@ -7,15 +7,12 @@ Each subcommand is a Hydra app over ``conf/``: overrides, ``--help``, ``-m`` swe
 from __future__ import annotations
 
 import logging
-import os
 import sys
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_CONF = os.path.join(_ROOT, "conf")
-OmegaConf.register_new_resolver("semrecon_root", lambda: _ROOT, replace=True)
+from flows.config import CONF_DIR as _CONF
 
 USAGE = """usage: semrecon COMMAND [OVERRIDES]
 

@@ -16,6 +16,7 @@ from typing import Any, Callable
 
 from omegaconf import DictConfig, OmegaConf
 
+from flows import config as _config  # noqa: F401  (registers the resolvers)
 from flows import datasets, outputs
 from flows.steps import STEPS, SceneContext, StepOutcome, run_step
 from flows.store import ArtifactRef, ArtifactStore

@@ -10,6 +10,7 @@ same way when they land; they are not declared before they are real.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
@@ -76,10 +77,19 @@ def run_step(step: Step, ctx: SceneContext, upstream: Mapping[str, ArtifactRef])
     inputs = {n: ctx.store.open(upstream[n]) for n in step.upstream}
     with ctx.store.writer(ctx.dataset, ctx.scene, step.name, key) as w:
         step.compute(ctx, inputs, w)
+        _fault_pause(step.name)
         w.attrs["compute_seconds"] = round(time.perf_counter() - t0, 3)
     seconds = time.perf_counter() - t0
     log.info("[%s] %-6s computed in %.1f s (%s)", ctx.scene, step.name, seconds, key)
     return StepOutcome(w.ref, False, seconds)  # type: ignore[attr-defined]
+
+
+def _fault_pause(step_name: str) -> None:
+    """Fault injection for the resume tests: ``SEMRECON_FAULT_PAUSE=tsdf:30`` holds the tsdf step
+    for 30 s after its arrays are written but before it commits, so a test can SIGKILL it there."""
+    spec = os.environ.get("SEMRECON_FAULT_PAUSE", "")
+    if spec.partition(":")[0] == step_name:
+        time.sleep(float(spec.partition(":")[2] or 30))
 
 
 # -- frames ---------------------------------------------------------------------------------------
