@@ -43,7 +43,7 @@ class SceneContext:
     progress: bool = True
 
     def bar(self, total: int, what: str) -> tqdm:
-        return tqdm(total=total, desc=f"{self.scene} {what}", unit="frame", disable=not self.progress, leave=False)
+        return tqdm(total=total, desc=f"{self.scene} {what}", unit="frame", disable=not self.progress, leave=False, mininterval=1.0)
 
 
 @dataclass(frozen=True)

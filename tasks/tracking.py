@@ -80,8 +80,10 @@ def track_rgbd_odometry(
         if (w, h) != (camera.width, camera.height):
             color = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
             depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+        # Native byte order: Open3D rejects the explicit '<f' buffers that Zarr returns.
         return o3d.t.geometry.RGBDImage(
-            o3d.t.geometry.Image(np.ascontiguousarray(color)), o3d.t.geometry.Image(np.ascontiguousarray(depth))
+            o3d.t.geometry.Image(np.ascontiguousarray(color, dtype=np.uint8)),
+            o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
         )
 
     poses = np.full((num_frames, 4, 4), np.nan)
@@ -100,7 +102,7 @@ def track_rgbd_odometry(
                 predicted = prev_pose @ velocity
                 init = np.linalg.inv(ref_pose) @ predicted  # current -> reference
                 res = odo.rgbd_odometry_multi_scale(
-                    img, ref_img, K, o3d.core.Tensor(init), 1.0, params.depth_max, criteria, method, loss
+                    img, ref_img, K, o3d.core.Tensor(np.ascontiguousarray(init, dtype=np.float64)), 1.0, params.depth_max, criteria, method, loss
                 )
                 T_ref_cur = res.transformation.numpy().astype(np.float64)
                 pose, fit = ref_pose @ T_ref_cur, float(res.fitness)

@@ -83,7 +83,8 @@ def fuse_tsdf(
         if not np.all(np.isfinite(pose)):
             continue
         t0 = time.perf_counter()
-        extrinsic = o3d.core.Tensor(np.linalg.inv(pose))  # world -> camera
+        # np.float64 / np.float32 (native byte order): Open3D rejects Zarr's explicit '<d' buffers.
+        extrinsic = o3d.core.Tensor(np.ascontiguousarray(np.linalg.inv(pose), dtype=np.float64))  # world -> camera
         depth_img = o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32))
         color_img = o3d.t.geometry.Image(np.ascontiguousarray(color.astype(np.float32) / 255.0))
         blocks = vbg.compute_unique_block_coordinates(depth_img, K, extrinsic, 1.0, params.depth_max, params.trunc_voxels)
