@@ -102,9 +102,9 @@ def write_run_outputs(
         "mesh_vertices": int(ts["vertices"].shape[0]),
         **dict(sc.attrs["metrics"]),
         "timings_s": {k: round(o.seconds, 3) for k, o in outcomes.items()},
-        "fps": {"tracking": po.attrs.get("fps"), "tsdf": ts.attrs.get("fps")},
+        "fps": {"tracking": po.attrs["timings"].get("fps"), "tsdf": ts.attrs["timings"].get("fps")},
         "steps": {
-            k: {"cached": o.cached, "key": o.ref.key, "uri": o.ref.uri, "compute_seconds": store.open(o.ref).attrs.get("compute_seconds")}
+            k: {"cached": o.cached, "key": o.ref.key, "uri": o.ref.uri, "compute_seconds": store.open(o.ref).attrs["timings"].get("compute_seconds")}
             for k, o in outcomes.items()
         },
         "wall_seconds": round(wall_seconds, 3),

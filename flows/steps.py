@@ -78,7 +78,7 @@ def run_step(step: Step, ctx: SceneContext, upstream: Mapping[str, ArtifactRef])
     with ctx.store.writer(ctx.dataset, ctx.scene, step.name, key) as w:
         step.compute(ctx, inputs, w)
         _fault_pause(step.name)
-        w.attrs["compute_seconds"] = round(time.perf_counter() - t0, 3)
+        w.timings["compute_seconds"] = round(time.perf_counter() - t0, 3)
     seconds = time.perf_counter() - t0
     log.info("[%s] %-6s computed in %.1f s (%s)", ctx.scene, step.name, seconds, key)
     return StepOutcome(w.ref, False, seconds)  # type: ignore[attr-defined]
@@ -203,13 +203,8 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
     w.put("lost", lost)
     w.put("keyframes", keys)
     tracked = int(np.all(np.isfinite(poses.reshape(n, -1)), axis=1).sum())
-    w.attrs.update(
-        method=str(tcfg.method),
-        tracking_seconds=seconds,
-        tracked_frames=tracked,
-        lost_frames=int(lost.sum()),
-        fps=(tracked / seconds) if seconds > 0 else None,
-    )
+    w.attrs.update(method=str(tcfg.method), tracked_frames=tracked, lost_frames=int(lost.sum()))
+    w.timings.update(tracking_seconds=seconds, fps=(tracked / seconds) if seconds > 0 else None)
 
 
 # -- tsdf -----------------------------------------------------------------------------------------
@@ -229,8 +224,8 @@ def compute_tsdf(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifac
     w.put("faces", m.faces)
     w.put("colors", m.colors)
     w.put("normals", m.normals)
-    w.attrs.update(
-        num_integrated=res.num_integrated,
+    w.attrs["num_integrated"] = res.num_integrated
+    w.timings.update(
         integrate_seconds=res.integrate_seconds,
         extract_seconds=res.extract_seconds,
         fps=res.num_integrated / res.integrate_seconds if res.integrate_seconds > 0 else None,

@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import uuid
 from dataclasses import dataclass
 from typing import Any, Iterator, Mapping
@@ -33,6 +34,7 @@ from zarr.storage import FsspecStore, LocalStore
 
 FORMAT_VERSION = 1  # bump when the layout of the store itself changes
 _TMP_MARK = ".partial-"
+_HOST = socket.gethostname().replace("-", "_")
 
 
 @dataclass(frozen=True)
@@ -90,11 +92,14 @@ class ArtifactWriter:
 
     ``put(name, array)`` writes a whole array; ``create(name, shape, dtype)`` then ``append(name, i,
     value)`` streams an array along its first axis (frames), so a step never holds all frames.
+    ``attrs`` are part of the content digest; ``timings`` (seconds, fps) are stored beside them as
+    ``attrs["timings"]`` but not hashed, since they change from run to run for the same content.
     """
 
     def __init__(self, group: zarr.Group) -> None:
         self.group = group
         self.attrs: dict[str, Any] = {}
+        self.timings: dict[str, Any] = {}
         self.ref: ArtifactRef | None = None  # set when the transaction commits
         self._digest = _Digest()
         self._streams: dict[str, zarr.Array] = {}
@@ -212,10 +217,12 @@ class _WriteTransaction:
         self.final = store.path(dataset, scene, step, key)
         self.ref: ArtifactRef | None = None
         # Local disk: write beside the final name, rename at the end. Object store: write in place.
-        self.tmp = f"{self.final}{_TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}" if store.local else self.final
+        self.tmp = f"{self.final}{_TMP_MARK}{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}" if store.local else self.final
 
     def __enter__(self) -> ArtifactWriter:
-        if not self.store.local and self.store.fs.exists(self.final):
+        if self.store.local:
+            _remove_dead_writers(self.final)
+        elif self.store.fs.exists(self.final):
             self.store.fs.rm(self.final, recursive=True)  # an incomplete leftover: lookup said so
         group = zarr.open_group(self.store._zarr_store(self.tmp, False), mode="w")
         group.attrs["complete"] = False
@@ -229,7 +236,8 @@ class _WriteTransaction:
             return
         attrs = dict(self.writer.attrs)
         digest = self.writer.finish()
-        self.writer.group.attrs.update({**attrs, "digest": digest, "step": self.names[2], "key": self.names[3]})
+        meta = {"digest": digest, "step": self.names[2], "key": self.names[3], "timings": dict(self.writer.timings)}
+        self.writer.group.attrs.update({**attrs, **meta})
         if self.store.local:
             self.writer.group.attrs["complete"] = True
             try:
@@ -250,6 +258,30 @@ class _WriteTransaction:
         self.ref = self.writer.ref = self.store.lookup(*self.names)
         if self.ref is None:
             raise RuntimeError(f"artifact {self.final} was written but does not read back as complete")
+
+
+def _remove_dead_writers(final: str) -> None:
+    """Delete temporary folders of this artifact left by writers on this host that no longer run
+    (a SIGKILLed run); a live writer's folder is left alone."""
+    folder, name = os.path.split(final)
+    if not os.path.isdir(folder):
+        return
+    for entry in os.listdir(folder):
+        if not entry.startswith(name + _TMP_MARK):
+            continue
+        host, _, rest = entry[len(name + _TMP_MARK) :].rpartition("-")[0].rpartition("-")
+        if host == _HOST and rest.isdigit() and not _alive(int(rest)):
+            shutil.rmtree(os.path.join(folder, entry), ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _protocols(fs: fsspec.AbstractFileSystem) -> tuple[str, ...]:

@@ -7,8 +7,10 @@ ground-truth mesh, for one scene. Which figures appear depends on what ground tr
   ``recon_completeness_m``, ``recon_precision``, ``recon_recall``, ``recon_fscore``.
 
 With tracked poses the reconstruction lives in the tracker's world frame (its first frame); it is
-brought into the ground-truth frame by the SE(3) alignment that the ATE computes, as the TUM
-benchmark aligns trajectories.
+brought into the ground-truth frame by an SE(3) alignment of the trajectories. The ATE itself aligns
+positions only, as the TUM benchmark does, but a short or straight path leaves the rotation about
+the path nearly free (measured: 16 frames with 2.4 mm ATE gave a 12 cm mesh error), so the mesh is
+aligned with the full poses: camera centres plus points 1 m along each camera axis.
 """
 
 from __future__ import annotations
@@ -40,6 +42,17 @@ class SceneArrays:
     gt_faces: Optional[np.ndarray] = None
 
 
+def pose_alignment(est_poses: np.ndarray, gt_poses: np.ndarray, axis_m: float = 1.0) -> np.ndarray:
+    """4x4 rigid transform taking the estimate's world into the ground truth's, fitted to camera
+    centres and to points ``axis_m`` along each camera axis (so orientations count, not only path)."""
+    offsets = np.vstack([np.zeros(3), np.eye(3) * axis_m])  # (4, 3) in camera frame
+
+    def points(P: np.ndarray) -> np.ndarray:
+        return (np.einsum("nij,kj->nki", P[:, :3, :3], offsets) + P[:, None, :3, 3]).reshape(-1, 3)
+
+    return trajectory_metrics.umeyama_alignment(points(est_poses), points(gt_poses))
+
+
 def _finite(poses: np.ndarray) -> np.ndarray:
     return np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1)
 
@@ -52,7 +65,7 @@ def score_scene(s: SceneArrays, cfg: dict[str, Any]) -> dict[str, Any]:
     if both.sum() >= 2:
         ate = trajectory_metrics.absolute_trajectory_error(s.est_poses[both], s.gt_poses[both], align=True)
         rpe = trajectory_metrics.relative_pose_error(s.est_poses[both], s.gt_poses[both], delta=int(cfg["rpe_delta_frames"]))
-        alignment = np.asarray(ate.alignment)
+        alignment = pose_alignment(s.est_poses[both], s.gt_poses[both])
         out.update(
             ate_rmse_m=float(ate.rmse),
             ate_mean_m=float(ate.mean),

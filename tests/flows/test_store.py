@@ -90,3 +90,30 @@ def test_an_fsspec_url_works_as_root():
     assert ref.uri.startswith("memory://")
     np.testing.assert_array_equal(store.open(ref)["x"][:], np.arange(4))
     assert store.list() == [ref]
+
+
+def test_a_new_writer_removes_temporaries_of_dead_writers_but_not_of_live_ones(tmp_path):
+    import subprocess
+
+    from flows.store import _HOST
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    folder = tmp_path / "d/s/step"
+    folder.mkdir(parents=True)
+    (folder / f"k.zarr.partial-{_HOST}-{dead.pid}-aaaa").mkdir()
+    (folder / f"k.zarr.partial-{_HOST}-{os.getpid()}-bbbb").mkdir()  # this process: alive
+    ArtifactStore(str(tmp_path)).write("d", "s", "step", "k", {"x": np.arange(2)}, {})
+    assert sorted(p.name for p in folder.iterdir()) == ["k.zarr", f"k.zarr.partial-{_HOST}-{os.getpid()}-bbbb"]
+
+
+def test_timings_are_stored_but_not_part_of_the_digest(tmp_path):
+    store = ArtifactStore(str(tmp_path))
+    refs = []
+    for key, seconds in (("a", 1.0), ("b", 2.0)):
+        with store.writer("d", "s", "step", key) as w:
+            w.put("x", np.arange(3))
+            w.timings["compute_seconds"] = seconds
+        refs.append(w.ref)
+    assert refs[0].digest == refs[1].digest
+    assert store.open(refs[1]).attrs["timings"] == {"compute_seconds": 2.0}

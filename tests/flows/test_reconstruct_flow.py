@@ -1,0 +1,69 @@
+"""The reconstruct_scene flow: caching across runs, selective recomputation, outputs."""
+
+import json
+import os
+
+import numpy as np
+
+from flows.reconstruct import reconstruct, reconstruct_scene_flow
+from flows.store import ArtifactStore
+
+
+def _digests(metrics):
+    return {k: v["uri"] for k, v in metrics["steps"].items()}
+
+
+def test_second_identical_run_computes_nothing_and_reproduces_the_artifacts(prefect_server, small_cfg, tmp_path):
+    from omegaconf import OmegaConf
+
+    cfg = small_cfg()
+    flow = reconstruct_scene_flow()
+    first = flow(OmegaConf.to_container(cfg, resolve=True), str(tmp_path / "run1"))
+    second = flow(OmegaConf.to_container(cfg, resolve=True), str(tmp_path / "run2"))
+    assert not any(s["cached"] for s in first["steps"].values())
+    assert all(s["cached"] for s in second["steps"].values())
+    assert _digests(first) == _digests(second)
+    assert second["wall_seconds"] < 0.1 * first["wall_seconds"]
+    for k in ("ate_rmse_m", "recon_accuracy_m", "num_keyframes", "mesh_vertices"):
+        assert first[k] == second[k]
+    for name in ("mesh.ply", "trajectory.txt", "metrics.json"):
+        assert os.path.getsize(tmp_path / "run2" / name) > 0
+
+
+def test_changing_the_voxel_size_recomputes_tsdf_and_score_but_not_the_poses(small_cfg, tmp_path):
+    a = reconstruct(small_cfg(), str(tmp_path / "a")).metrics
+    b = reconstruct(small_cfg("tsdf.voxel_size=0.04"), str(tmp_path / "b")).metrics
+    assert {k: v["cached"] for k, v in b["steps"].items()} == {"frames": True, "poses": True, "tsdf": False, "score": False}
+    assert a["steps"]["poses"]["uri"] == b["steps"]["poses"]["uri"]
+    assert a["steps"]["tsdf"]["uri"] != b["steps"]["tsdf"]["uri"]
+    assert b["mesh_vertices"] < a["mesh_vertices"]
+
+
+def test_metrics_json_holds_the_documented_keys(small_cfg, tmp_path):
+    m = reconstruct(small_cfg(), str(tmp_path / "run")).metrics
+    on_disk = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    for key in ("num_frames", "num_keyframes", "skipped_frames", "tracking_lost_frames", "ate_rmse_m",
+                "rpe_trans_rmse_m", "recon_accuracy_m", "recon_completeness_m", "recon_fscore",
+                "timings_s", "fps", "provenance"):  # fmt: skip
+        assert key in on_disk, key
+    assert on_disk["num_frames"] == 16
+    assert set(on_disk["fps"]) == {"tracking", "tsdf"}
+    assert on_disk["provenance"]["config"]["tsdf"]["voxel_size"] == 0.02
+    assert on_disk["provenance"]["packages"]["open3d-cpu"] == "0.19.0"
+    assert m["ate_rmse_m"] < 0.05  # a short, smooth synthetic path
+
+
+def test_the_trajectory_is_written_in_tum_format(small_cfg, tmp_path):
+    from tasks.io.trajectory import read_tum_trajectory
+
+    reconstruct(small_cfg(), str(tmp_path / "run"))
+    stamps, poses = read_tum_trajectory(tmp_path / "run" / "trajectory.txt")
+    assert len(stamps) == 16
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)  # the tracker's world = first frame
+
+
+def test_the_store_lists_what_the_run_produced(small_cfg, tmp_path):
+    cfg = small_cfg()
+    reconstruct(cfg, str(tmp_path / "run"))
+    store = ArtifactStore(cfg.paths.store)
+    assert [r.step for r in store.list(dataset="synthetic", scene="room0000")] == sorted(["frames", "poses", "score", "tsdf"])
