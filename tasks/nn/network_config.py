@@ -1,0 +1,143 @@
+"""Configuration of the 2D-3D semantic segmentation network (``SemanticReconNet``) and presets.
+
+``network_config(name, **overrides)`` returns a ``NetworkConfig``:
+
+* ``paper``: the paper's implementation details (section V): semantic images 240x320, ResNet-18
+  pyramid channels 512/256/128/96 (L1..L4, coarse to fine), DoT channels 256/128/128/96, 5 cm
+  voxels, MinkUNet34C 3D branch, 20 ScanNet classes;
+* ``mid``: a CPU-sized middle (ResNet-18 at half width, MinkUNet14-like at half width);
+* ``tiny``: for tests and CPU training on a 2-core machine (48x64 images, 10 cm voxels);
+* a ``-3d`` suffix (``paper-3d``, ...) gives the same network's 3D branch alone (MinkUNet, no
+  SP-Block), the ablation baseline.
+
+Level indexing, used throughout: the paper's pyramid levels L1..L4 run coarse to fine (image
+strides 32, 16, 8, 4); L_i is fused into the MinkUNet encoder level ``l = 5 - i`` (tensor
+stride 2**l = 16, 8, 4, 2 voxels). Tuples of per-level values are in L1..L4 order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from tasks.nn.minkunet import MinkUNetConfig, minkunet_config
+from tasks.nn.resnet18_pyramid import PyramidConfig, semantic_channels
+
+PAPER_LEVELS = (1, 2, 3, 4)
+
+
+def encoder_level(paper_level: int) -> int:
+    """MinkUNet encoder level (tensor stride 2**l) that pyramid level L_i is fused into."""
+    if paper_level not in PAPER_LEVELS:
+        raise ValueError(f"pyramid levels are 1..4, got {paper_level}")
+    return 5 - paper_level
+
+
+@dataclass(frozen=True)
+class SPBlockConfig:
+    """The SP-Block (``tasks.nn.sp_block``).
+
+    ``voxel_size`` (m) and ``origin`` (m, 3) must be those the voxel coordinates were made with
+    (``voxelize``: coordinate ``floor((p - origin) / voxel_size)``, origin 0 there).
+    ``depth_tolerance``: a voxel passes view k's depth test when ``|z - D_k(u, v)| <=
+    depth_tolerance * stride * voxel_size`` (stride = the level's tensor stride).
+    ``min_depth`` (m): voxels nearer than this (or behind the camera) are not in front.
+    ``sampling``: ``"bilinear"`` (default) or ``"nearest"`` feature sampling.
+    ``alignment``: how K is scaled to a feature map: ``"resize"`` (default; the map is taken as
+    the image resampled to its size: ``s = h_l / H``, ``cx' = (cx + 0.5) s - 0.5``) or
+    ``"stride"`` (the receptive-field centre of pixel i of a stride-S map of zero-padded odd
+    convolutions is image pixel S i: ``s = 1 / S``, ``cx' = cx s``).
+    """
+
+    pyramid: PyramidConfig = field(default_factory=PyramidConfig)
+    dot_channels: tuple[int, ...] = (256, 128, 128, 96)
+    dot_layers: int = 4
+    dot_kernel: int = 3
+    voxel_size: float = 0.05
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    depth_tolerance: float = 1.0
+    min_depth: float = 0.05
+    sampling: str = "bilinear"
+    alignment: str = "resize"
+    bn_momentum: float = 0.1
+
+    def __post_init__(self) -> None:
+        if len(self.dot_channels) != 4:
+            raise ValueError("dot_channels needs 4 entries (L1..L4)")
+        if self.sampling not in ("bilinear", "nearest"):
+            raise ValueError(f"sampling must be bilinear or nearest, got {self.sampling!r}")
+        if self.alignment not in ("resize", "stride"):
+            raise ValueError(f"alignment must be resize or stride, got {self.alignment!r}")
+        if self.voxel_size <= 0 or self.dot_layers < 1:
+            raise ValueError("voxel_size must be > 0 and dot_layers >= 1")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """``minkunet``: the 3D branch without extra channels (``SemanticReconNet`` adds the
+    SP-Block's per level). ``use_2d=False``: the 3D branch alone. ``semantic_encoding`` /
+    ``num_semantic_classes``: how ``Views.from_semantic`` encodes label maps (fixes the
+    pyramid's input channels)."""
+
+    name: str = "paper"
+    minkunet: MinkUNetConfig = field(default_factory=lambda: minkunet_config("minkunet34c"))
+    sp_block: SPBlockConfig = field(default_factory=SPBlockConfig)
+    use_2d: bool = True
+    semantic_encoding: str = "onehot"
+    num_semantic_classes: int = 41
+
+    def __post_init__(self) -> None:
+        want = semantic_channels(self.semantic_encoding, self.num_semantic_classes)
+        if self.sp_block.pyramid.in_channels != want:
+            raise ValueError(f"pyramid in_channels {self.sp_block.pyramid.in_channels} != "
+                             f"{want} of the {self.semantic_encoding!r} encoding")
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.sp_block.pyramid.image_size
+
+    @property
+    def extra_channels(self) -> tuple[int, ...]:
+        """Channels the SP-Block adds per encoder level 0..4."""
+        out = [0] * 5
+        if self.use_2d:
+            for i, c in zip(PAPER_LEVELS, self.sp_block.dot_channels):
+                out[encoder_level(i)] = c
+        return tuple(out)
+
+
+def _preset(name: str, unet: str, width: int, pyr: tuple, dot: tuple, voxel: float,
+            image: tuple, in_channels: int = 3, num_classes: int = 20) -> NetworkConfig:
+    return NetworkConfig(
+        name=name,
+        minkunet=minkunet_config(unet, in_channels=in_channels, num_classes=num_classes),
+        sp_block=SPBlockConfig(pyramid=PyramidConfig(in_channels=semantic_channels("onehot"),
+                                                     base_width=width, channels=pyr,
+                                                     image_size=image),
+                               dot_channels=dot, voxel_size=voxel))
+
+
+NETWORK_PRESETS: dict[str, NetworkConfig] = {
+    "paper": _preset("paper", "minkunet34c", 64, (512, 256, 128, 96), (256, 128, 128, 96),
+                     0.05, (240, 320)),
+    "mid": _preset("mid", "mid", 32, (128, 64, 48, 32), (64, 48, 48, 32), 0.05, (240, 320)),
+    "tiny": _preset("tiny", "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.1, (48, 64)),
+}
+
+
+def network_config(name: str, **overrides) -> NetworkConfig:
+    """A preset by name (``paper``, ``mid``, ``tiny``; ``-3d`` suffix: 3D branch only), fields
+    overridden by keyword (e.g. ``minkunet=minkunet_config("minkunet18a")``)."""
+    key = name.lower()
+    three_d = key.endswith("-3d")
+    base = key[:-3] if three_d else key
+    if base not in NETWORK_PRESETS:
+        raise KeyError(f"unknown network preset {name!r}; have "
+                       f"{sorted(NETWORK_PRESETS)} (and their -3d variants)")
+    cfg = replace(NETWORK_PRESETS[base], name=key)
+    if three_d:
+        cfg = replace(cfg, use_2d=False)
+    return replace(cfg, **overrides)
+
+
+__all__ = ["NETWORK_PRESETS", "PAPER_LEVELS", "NetworkConfig", "SPBlockConfig", "encoder_level",
+           "network_config"]

@@ -1,0 +1,296 @@
+"""The SP-Block (semantic projection block) and the fused 2D-3D network ``SemanticReconNet``.
+
+For V views (``Views``: encoded semantic images, label maps R*_k, camera-to-world poses,
+intrinsics K at the image resolution, optional depth) the SP-Block
+
+(a) runs ``ResNet18Pyramid`` on the images: levels L1..L4 (image strides 32, 16, 8, 4);
+(b) projects level L_i into the voxels of MinkUNet encoder level ``l = 5 - i`` (tensor stride
+    ``s = 2**l`` = 16, 8, 4, 2), at that level's own coordinates, so the work per level is its
+    voxel count. A voxel with coordinate ``c`` (a multiple of ``s``, finest-voxel units) covers
+    finest voxels ``[c, c + s)`` per axis; its centre is ``origin + (c + s/2) * voxel_size``
+    (the inverse of ``voxelize``'s ``floor``). The centre goes world -> camera with
+    ``inverse(pose)`` and is projected with K at the image resolution (``u = fx x/z + cx``,
+    pixel centres at integers, pixel ``round(u)``). It is in view k's B_k when it is
+    - in front: ``z > min_depth``;
+    - inside the image: ``0 <= round(u) < W``, ``0 <= round(v) < H``;
+    - on a segmented pixel: ``labels_k[round(v), round(u)] > 0`` (R*_k, the paper's AND);
+    - passing the depth test (when depth is given): ``D_k > 0`` there and
+      ``|z - D_k| <= depth_tolerance * s * voxel_size`` (occluded voxels, behind another
+      surface, fail; invalid depth fails; no depth given: no depth test).
+    Features of B_k voxels are sampled from the level's map at ``u' = fx' x/z + cx'`` with K
+    scaled to the map (``SPBlockConfig.alignment``; default ``cx' = (cx + 0.5) s - 0.5``,
+    ``s = map width / image width``), bilinearly (default; clamped to the map, exact at pixel
+    centres) or at the nearest pixel.
+(c) The per-view volumes of a level, the paper's N x C x V, are kept sparse: the B_k voxels of
+    all views stacked as batch items of one sparse tensor (batch index = view index), so DoT's
+    four SubMConv3d + BN + ReLU layers run on each view's visible voxels, without mixing views.
+    A sparse max-pool over views (``segment_max`` by voxel row) then gives each voxel the
+    channel-wise max over the views whose B_k holds it; voxels that no view sees get 0 (DoT ends
+    with a ReLU, so this equals a max that counts unseeing views as 0).
+
+Relation to the paper's ``F^V = sum_v sum_l DoT(F^{v,l})``: views are aggregated with the max
+(the text: "a sparse max-pooling layer ... to aggregate feature volumes from different views"),
+not a sum, which also keeps the scale independent of V; levels are not summed but kept
+separate, each concatenated to its matching encoder level (the text: "corresponding levels of
+encoders' features F_3D ... and F^V ... fused by a concatenation"), since the levels live on
+different voxel grids.
+
+(d) ``SemanticReconNet(config)``: MinkUNet + SP-Block; ``forward(x, views)`` -> per-voxel
+logits (a ``SparseTensor`` on ``x``'s coordinates). ``config.use_2d=False`` builds the 3D
+branch alone (no SP-Block parameters).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from tasks.nn.minkunet import MinkUNet
+from tasks.nn.network_config import (PAPER_LEVELS, NetworkConfig, SPBlockConfig, encoder_level,
+                                     network_config)
+from tasks.nn.resnet18_pyramid import ResNet18Pyramid, encode_semantic_image
+from tasks.nn.sparse import (SparseBatchNorm, SparseReLU, SparseTensor, SubMConv3d,
+                             segment_max)
+
+
+@dataclass
+class Views:
+    """V views of one or more scenes.
+
+    ``images`` (V, C, H, W) float: encoded semantic images (``encode_semantic_image``);
+    ``labels`` (V, H, W) int: R*_k, > 0 = segmented; ``poses`` (V, 4, 4) camera-to-world (m);
+    ``intrinsics`` (V, 3, 3) or (3, 3) at H x W; ``depth`` (V, H, W) z-depth in m (0 = invalid)
+    or None (no depth test); ``batch`` (V,) the scene (voxel batch index) of each view, None = 0.
+    """
+
+    images: torch.Tensor
+    labels: torch.Tensor
+    poses: torch.Tensor
+    intrinsics: torch.Tensor
+    depth: torch.Tensor | None = None
+    batch: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        v, _, h, w = self.images.shape
+        if self.intrinsics.dim() == 2:
+            self.intrinsics = self.intrinsics.expand(v, 3, 3)
+        if self.batch is None:
+            self.batch = torch.zeros(v, dtype=torch.long, device=self.images.device)
+        shapes = {"labels": (self.labels, (v, h, w)), "poses": (self.poses, (v, 4, 4)),
+                  "intrinsics": (self.intrinsics, (v, 3, 3)), "batch": (self.batch, (v,))}
+        if self.depth is not None:
+            shapes["depth"] = (self.depth, (v, h, w))
+        for name, (t, want) in shapes.items():
+            if tuple(t.shape) != want:
+                raise ValueError(f"Views.{name} has shape {tuple(t.shape)}, expected {want}")
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return int(self.images.shape[2]), int(self.images.shape[3])
+
+    def to(self, device) -> "Views":
+        mv = (lambda t: None if t is None else t.to(device))  # noqa: E731
+        return Views(mv(self.images), mv(self.labels), mv(self.poses), mv(self.intrinsics),
+                     mv(self.depth), mv(self.batch))
+
+    def select(self, index) -> "Views":
+        """The views at ``index`` (a list / tensor of view indices)."""
+        idx = torch.as_tensor(index, dtype=torch.long, device=self.images.device)
+        pick = (lambda t: None if t is None else t[idx])  # noqa: E731
+        return Views(pick(self.images), pick(self.labels), pick(self.poses),
+                     pick(self.intrinsics), pick(self.depth), pick(self.batch))
+
+    @classmethod
+    def from_semantic(cls, labels, probs, poses, intrinsics, depth=None, batch=None,
+                      mode: str = "onehot", num_classes: int = 41) -> "Views":
+        """Views from label maps (V, H, W) and probability maps (V, H, W) (or None)."""
+        labels = torch.as_tensor(labels).long()
+        images = encode_semantic_image(labels, probs, num_classes=num_classes, mode=mode)
+        as_t = (lambda t: None if t is None else torch.as_tensor(t).to(labels.device))  # noqa
+        return cls(images, labels, as_t(poses).float(), as_t(intrinsics).float(),
+                   None if depth is None else as_t(depth).float(), as_t(batch))
+
+
+def scale_intrinsics(K: torch.Tensor, sx: float, sy: float, alignment: str = "resize"
+                     ) -> torch.Tensor:
+    """K (..., 3, 3) of an image scaled by (sx, sy): ``resize``: ``cx' = (cx + 0.5) sx - 0.5``
+    (integer pixel centres kept, as ``PinholeCamera.scaled``); ``stride``: ``cx' = cx sx``."""
+    K = K.clone()
+    half = 0.5 if alignment == "resize" else 0.0
+    K[..., 0, 0] *= sx
+    K[..., 1, 1] *= sy
+    K[..., 0, 2] = (K[..., 0, 2] + half) * sx - half
+    K[..., 1, 2] = (K[..., 1, 2] + half) * sy - half
+    return K
+
+
+def voxel_centres(coords: torch.Tensor, stride: int, voxel_size: float,
+                  origin=(0.0, 0.0, 0.0)) -> torch.Tensor:
+    """World centres (N, 3) float64 of voxels ``coords`` (N, 4) at tensor ``stride``."""
+    org = torch.as_tensor(origin, dtype=torch.float64, device=coords.device)
+    return org + (coords[:, 1:].double() + stride / 2.0) * voxel_size
+
+
+def project_to_view(centres: torch.Tensor, pose: torch.Tensor, K: torch.Tensor,
+                    labels: torch.Tensor, depth: torch.Tensor | None, tolerance: float,
+                    min_depth: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """B_k of one view: indices (M,) into ``centres`` (N, 3) world (m) passing the tests of the
+    module docstring, and their camera-frame points (M, 3) float64."""
+    pose, K = pose.double(), K.double()
+    R, t = pose[:3, :3], pose[:3, 3]
+    cam = (centres - t) @ R  # R^T (p - t), row vectors
+    z = cam[:, 2]
+    zs = torch.where(z > min_depth, z, torch.ones_like(z))
+    u = K[0, 0] * cam[:, 0] / zs + K[0, 2]
+    v = K[1, 1] * cam[:, 1] / zs + K[1, 2]
+    h, w = labels.shape
+    ui, vi = torch.floor(u + 0.5), torch.floor(v + 0.5)
+    ok = (z > min_depth) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    idx = ok.nonzero(as_tuple=True)[0]
+    pix = vi[idx].long() * w + ui[idx].long()
+    keep = labels.reshape(-1)[pix] > 0
+    if depth is not None:
+        d = depth.reshape(-1)[pix].double()
+        keep &= (d > 0) & ((z[idx] - d).abs() <= tolerance)
+    idx = idx[keep]
+    return idx, cam[idx]
+
+
+def sample_features(fmap: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
+                    mode: str = "bilinear") -> torch.Tensor:
+    """Rows (M, C) of ``fmap`` (C, h, w) at pixel coordinates (u, v) (M,) (centres at integers;
+    clamped to the map)."""
+    c, h, w = fmap.shape
+    flat = fmap.reshape(c, h * w)
+    u, v = u.clamp(0, w - 1), v.clamp(0, h - 1)
+    if mode == "nearest":
+        ui, vi = torch.floor(u + 0.5).long(), torch.floor(v + 0.5).long()
+        return flat[:, vi * w + ui].t()
+    u0 = torch.floor(u).clamp(max=max(w - 2, 0))
+    v0 = torch.floor(v).clamp(max=max(h - 2, 0))
+    du, dv = (u - u0).to(fmap.dtype), (v - v0).to(fmap.dtype)
+    u0, v0 = u0.long(), v0.long()
+    u1, v1 = (u0 + 1).clamp(max=w - 1), (v0 + 1).clamp(max=h - 1)
+    out = (flat[:, v0 * w + u0] * ((1 - du) * (1 - dv)) + flat[:, v0 * w + u1] * (du * (1 - dv))
+           + flat[:, v1 * w + u0] * ((1 - du) * dv) + flat[:, v1 * w + u1] * (du * dv))
+    return out.t()
+
+
+class SPBlock(nn.Module):
+    """``forward(x, views) -> {encoder level l: SparseTensor (N_l, dot_channels) on x's
+    coordinates at stride 2**l}`` for l = 4, 3, 2, 1 (pyramid L1..L4), in ``x``'s
+    ``CoordinateManager`` (the coarse coordinate sets are made there, once, exactly as the
+    MinkUNet encoder's strided convolutions make them).
+
+    A level whose B_k hold no (voxel, view) pair, or only one in training mode (BatchNorm needs
+    two), contributes zeros. Memory per level: the level's voxels times V for the masks (one
+    view at a time) and the (voxel, view) pairs in B_k times the channels for DoT.
+    """
+
+    def __init__(self, config: SPBlockConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or SPBlockConfig()
+        self.config = cfg
+        self.pyramid = ResNet18Pyramid(cfg.pyramid)
+        self.dot = nn.ModuleList()
+        for c_in, c_out in zip(cfg.pyramid.channels, cfg.dot_channels):
+            mods = []
+            for j in range(cfg.dot_layers):
+                mods += [SubMConv3d(c_in if j == 0 else c_out, c_out, cfg.dot_kernel),
+                         SparseBatchNorm(c_out, momentum=cfg.bn_momentum), SparseReLU()]
+            self.dot.append(nn.Sequential(*mods))
+
+    def feature_intrinsics(self, K: torch.Tensor, image_hw, feature_hw, stride: int
+                           ) -> torch.Tensor:
+        """K (V, 3, 3) at the image resolution -> at a ``stride`` feature map's resolution."""
+        if self.config.alignment == "stride":
+            return scale_intrinsics(K, 1.0 / stride, 1.0 / stride, "stride")
+        return scale_intrinsics(K, feature_hw[1] / image_hw[1], feature_hw[0] / image_hw[0])
+
+    def volume(self, coords: torch.Tensor, stride: int, fmaps: torch.Tensor, views: Views,
+               image_stride: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The level's per-view volume (the paper's N x C x V, sparse): ``rows`` (M,) voxel row
+        in ``coords``, ``view`` (M,) view index, ``feats`` (M, C) sampled features, one entry
+        per (voxel, view) pair in B_k. ``fmaps`` (V, C, h, w) are the level's maps."""
+        cfg = self.config
+        centres = voxel_centres(coords, stride, cfg.voxel_size, cfg.origin)
+        Kf = self.feature_intrinsics(views.intrinsics.double(), views.image_size,
+                                     fmaps.shape[-2:], image_stride)
+        tol = cfg.depth_tolerance * stride * cfg.voxel_size
+        rows, view, feats = [], [], []
+        for k in range(len(views)):
+            sel = (coords[:, 0] == views.batch[k]).nonzero(as_tuple=True)[0]
+            with torch.no_grad():
+                depth = None if views.depth is None else views.depth[k]
+                idx, cam = project_to_view(centres[sel], views.poses[k], views.intrinsics[k],
+                                           views.labels[k], depth, tol, cfg.min_depth)
+            u = Kf[k, 0, 0] * cam[:, 0] / cam[:, 2] + Kf[k, 0, 2]
+            v = Kf[k, 1, 1] * cam[:, 1] / cam[:, 2] + Kf[k, 1, 2]
+            rows.append(sel[idx])
+            view.append(torch.full_like(idx, k))
+            feats.append(sample_features(fmaps[k], u, v, cfg.sampling))
+        if not rows:
+            empty = torch.zeros(0, dtype=torch.long, device=coords.device)
+            return empty, empty, fmaps.new_zeros((0, fmaps.shape[1]))
+        return torch.cat(rows), torch.cat(view), torch.cat(feats)
+
+    def forward(self, x: SparseTensor, views: Views | None) -> dict[int, SparseTensor]:
+        cfg = self.config
+        if x.stride != 1:
+            raise ValueError("the SP-Block needs the voxel tensor at stride 1")
+        strides, s = {}, 1
+        for lvl in range(1, 5):  # the encoder's coordinate sets (cached in x's manager)
+            s = x.manager.downsample(s, 2)
+            strides[lvl] = s
+        fmaps = None
+        if views is not None and len(views) > 0:
+            fmaps = self.pyramid(views.images.to(x.feats.dtype))
+        out = {}
+        for i, dot, c_out, img_stride in zip(PAPER_LEVELS, self.dot, cfg.dot_channels,
+                                             self.pyramid.strides):
+            lvl = encoder_level(i)
+            s = strides[lvl]
+            coords = x.manager.coords(s)
+            n = coords.shape[0]
+            pooled = x.feats.new_zeros((n, c_out))
+            if fmaps is not None:
+                rows, view, feats = self.volume(coords, s, fmaps[i - 1], views, img_stride)
+                if rows.numel() >= 2 or (rows.numel() == 1 and not self.training):
+                    stacked = torch.cat([view.unsqueeze(1), coords[rows, 1:]], dim=1)
+                    y = dot(SparseTensor(feats, stacked, stride=s))
+                    pooled = segment_max(y.feats, rows, n)
+            out[lvl] = SparseTensor(pooled, stride=s, manager=x.manager)
+        return out
+
+
+class SemanticReconNet(nn.Module):
+    """MinkUNet (``unet``) + SP-Block (``sp_block``, None for the 3D branch alone).
+
+    ``forward(x, views=None)``: ``x`` voxels at stride 1 with colour (and optional normal)
+    features (``config.minkunet.in_channels``), coordinates made with
+    ``config.sp_block.voxel_size`` / ``origin``; returns logits (N, num_classes) as a
+    ``SparseTensor`` on ``x``'s coordinates. Without views (or none seeing a voxel) the
+    SP-Block contributes zeros.
+    """
+
+    def __init__(self, config: NetworkConfig | str = "paper") -> None:
+        super().__init__()
+        cfg = network_config(config) if isinstance(config, str) else config
+        self.config = cfg
+        self.unet = MinkUNet(cfg.minkunet.with_extra(cfg.extra_channels))
+        self.sp_block = SPBlock(cfg.sp_block) if cfg.use_2d else None
+
+    def forward(self, x: SparseTensor, views: Views | None = None) -> SparseTensor:
+        extra = None
+        if self.sp_block is not None:
+            extra = self.sp_block(x, views)
+        return self.unet(x, extra)
+
+
+__all__ = ["SPBlock", "SemanticReconNet", "Views", "project_to_view", "sample_features",
+           "scale_intrinsics", "voxel_centres"]
