@@ -15,6 +15,19 @@ defaults:
 hydra:
   job:
     chdir: false
+  job_logging:  # quiet: semrecon's step lines at INFO, everything else (Prefect, httpx) WARNING
+    formatters:
+      simple:
+        format: "[%(asctime)s] %(message)s"
+    root:
+      level: WARNING
+    loggers:
+      semrecon:
+        level: INFO
+      prefect:
+        level: WARNING
+      httpx:
+        level: WARNING
   run:
     dir: ${paths.outputs}/runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
   sweep:

@@ -15,5 +15,15 @@ mesh: null         # PLY / OBJ in world coordinates
 hydra:
   job:
     chdir: false
+  job_logging:
+    root:
+      level: WARNING
+    loggers:
+      semrecon:
+        level: INFO
+      prefect:
+        level: WARNING
+      httpx:
+        level: WARNING
   run:
     dir: ${paths.outputs}/score/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}

@@ -6,7 +6,6 @@ Each subcommand is a Hydra app over ``conf/``: overrides, ``--help``, ``-m`` swe
 
 from __future__ import annotations
 
-import logging
 import sys
 
 import hydra
@@ -20,11 +19,6 @@ commands:
   run     one scene: frames -> poses -> TSDF mesh -> scores (cached steps); --help lists the groups
   score   score an external trajectory and/or mesh against a dataset's ground truth
 """
-
-
-def _setup_logging() -> None:
-    logging.basicConfig(format="%(message)s", level=logging.INFO, stream=sys.stdout)
-    logging.getLogger("semrecon").setLevel(logging.INFO)
 
 
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="config")
@@ -62,7 +56,6 @@ def main(argv: list[str] | None = None) -> None:
     if command not in COMMANDS:
         print(f"semrecon: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
         raise SystemExit(2)
-    _setup_logging()
     sys.argv = [f"semrecon {command}", *rest]
     COMMANDS[command]()
 

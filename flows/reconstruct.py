@@ -83,12 +83,22 @@ def reconstruct_scene_flow():
     return reconstruct_scene
 
 
+def _quiet_prefect() -> None:
+    """Prefect's run loggers at the configured level (PREFECT_LOGGING_LEVEL, WARNING by default):
+    Hydra's logging set-up otherwise lets their INFO lines through to the console."""
+    level = os.environ.get("PREFECT_LOGGING_LEVEL", "WARNING")
+    for name in ("prefect", "prefect.flow_runs", "prefect.task_runs", "httpx"):
+        logging.getLogger(name).setLevel(level)
+
+
 def run_scene(cfg: DictConfig, output_dir: str) -> dict[str, Any]:
     """Entry point of ``semrecon run``: the flow under Prefect, or plain calls with runner.orchestrator=none."""
     os.makedirs(output_dir, exist_ok=True)
     if cfg.runner.orchestrator == "prefect":
         container = OmegaConf.to_container(cfg, resolve=True)
-        return reconstruct_scene_flow()(container, output_dir)
+        flow = reconstruct_scene_flow()
+        _quiet_prefect()
+        return flow(container, output_dir)
     if cfg.runner.orchestrator != "none":
         raise ValueError(f"runner.orchestrator must be 'prefect' or 'none', got {cfg.runner.orchestrator!r}")
     return reconstruct(cfg, output_dir).metrics
