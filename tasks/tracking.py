@@ -19,7 +19,7 @@ import numpy as np
 from tasks.camera import PinholeCamera
 from tasks.trajectory_metrics import associate
 
-VERSION = "1"
+VERSION = "2"
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,7 @@ class OdometryParams:
     keyframe_rotation_deg: float = 10.0  # ... or this much rotation
     min_fitness: float = 0.3  # below: the frame is lost (too few inlier correspondences)
     max_jump_m: float = 0.25  # a correction this far from the constant-velocity prediction is lost too
+    reanchor_after: int = 3  # lost this many frames in a row: restart tracking from the current frame
 
 
 @dataclass
@@ -92,6 +93,7 @@ def track_rgbd_odometry(
     fitness = np.zeros(num_frames)
     ref_img, ref_pose = None, None
     prev_pose, velocity = None, np.eye(4)  # velocity: last frame-to-frame motion (camera frame)
+    streak = 0  # frames lost in a row
     for i, (valid, color, depth) in enumerate(frames):
         t0 = time.perf_counter()
         if valid:
@@ -101,24 +103,32 @@ def track_rgbd_odometry(
             else:
                 predicted = prev_pose @ velocity
                 init = np.linalg.inv(ref_pose) @ predicted  # current -> reference
-                res = odo.rgbd_odometry_multi_scale(
-                    img, ref_img, K, o3d.core.Tensor(np.ascontiguousarray(init, dtype=np.float64)), 1.0, params.depth_max, criteria, method, loss
-                )
-                T_ref_cur = res.transformation.numpy().astype(np.float64)
-                pose, fit = ref_pose @ T_ref_cur, float(res.fitness)
-                jump = np.linalg.norm(pose[:3, 3] - predicted[:3, 3])
-                if fit < params.min_fitness or not np.all(np.isfinite(pose)) or jump > params.max_jump_m:
-                    # Lost: keep the prediction, flag it, and re-anchor on this frame so tracking
-                    # can continue from here (never silently wrong: the flag reaches metrics.json).
+                try:
+                    res = odo.rgbd_odometry_multi_scale(
+                        img, ref_img, K, o3d.core.Tensor(np.ascontiguousarray(init, dtype=np.float64)), 1.0,
+                        params.depth_max, criteria, method, loss,
+                    )  # fmt: skip
+                    T_ref_cur = res.transformation.numpy().astype(np.float64)
+                    pose, fit = ref_pose @ T_ref_cur, float(res.fitness)
+                except RuntimeError:  # Open3D raises on a singular system (nothing to register)
+                    pose, fit = np.full((4, 4), np.nan), 0.0
+                jump = np.linalg.norm(pose[:3, 3] - predicted[:3, 3]) if np.all(np.isfinite(pose)) else np.inf
+                if fit < params.min_fitness or jump > params.max_jump_m:
+                    # Lost: keep the prediction and flag it (never silently wrong: the flag reaches
+                    # metrics.json). The next frames are tried against the last good reference;
+                    # after `reanchor_after` lost frames in a row tracking restarts from here.
                     pose, lost[i] = predicted, True
+            streak = streak + 1 if lost[i] else 0
             if prev_pose is not None and not lost[i]:
                 velocity = np.linalg.inv(prev_pose) @ pose
+            elif lost[i]:
+                velocity = np.eye(4)
             rel = np.linalg.inv(ref_pose) @ pose if ref_pose is not None else None
             if (
                 rel is None
-                or lost[i]
-                or np.linalg.norm(rel[:3, 3]) > params.keyframe_translation_m
-                or _rotation_deg(rel) > params.keyframe_rotation_deg
+                or streak >= params.reanchor_after
+                or (not lost[i] and np.linalg.norm(rel[:3, 3]) > params.keyframe_translation_m)
+                or (not lost[i] and _rotation_deg(rel) > params.keyframe_rotation_deg)
             ):
                 ref_img, ref_pose = img, pose
             poses[i], fitness[i], prev_pose = pose, fit, pose

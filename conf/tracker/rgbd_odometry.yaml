@@ -10,3 +10,4 @@ odometry:
   keyframe_rotation_deg: 10.0
   min_fitness: 0.3
   max_jump_m: 0.25
+  reanchor_after: 3          # lost this many frames in a row: restart from the current frame
