@@ -35,6 +35,8 @@ from typing import Optional
 
 import numpy as np
 
+from tasks import trajectory_metrics
+
 from tasks.camera import PinholeCamera
 from tasks.io import _common as C
 from tasks.io.images import read_color, read_depth
@@ -70,27 +72,11 @@ def read_file_list(path: str | Path) -> list[tuple[float, list[str]]]:
     return rows
 
 
-def associate(first: np.ndarray, second: np.ndarray, max_difference: float = 0.02, offset: float = 0.0) -> list[tuple[int, int]]:
-    """Index pairs ``(i, j)`` matching stamps ``first[i]`` and ``second[j] + offset`` as TUM's
-    ``associate.py``: every pair closer than ``max_difference``, greedily by increasing difference
-    (ties by first, then second stamp), each stamp used at most once; sorted by ``first``."""
-    a, b = np.asarray(first, np.float64), np.asarray(second, np.float64) + offset
-    order = np.argsort(b, kind="stable")
-    bs = b[order]
-    lo = np.searchsorted(bs, a - max_difference, side="left")
-    hi = np.searchsorted(bs, a + max_difference, side="right")
-    cand_i = np.repeat(np.arange(len(a)), hi - lo)
-    cand_j = order[np.concatenate([np.arange(l, h) for l, h in zip(lo, hi)]).astype(np.int64)] if len(a) else np.zeros(0, np.int64)
-    diff = np.abs(a[cand_i] - b[cand_j])
-    keep = diff < max_difference
-    cand_i, cand_j, diff = cand_i[keep], cand_j[keep], diff[keep]
-    used_a, used_b, pairs = np.zeros(len(a), bool), np.zeros(len(b), bool), []
-    for k in np.lexsort((b[cand_j], a[cand_i], diff)):
-        i, j = cand_i[k], cand_j[k]
-        if not used_a[i] and not used_b[j]:
-            used_a[i] = used_b[j] = True
-            pairs.append((int(i), int(j)))
-    return sorted(pairs, key=lambda p: (a[p[0]], b[p[1]]))
+def associate(first, second, max_difference: float = 0.02, offset: float = 0.0) -> list[tuple[int, int]]:
+    """Index pairs ``(i, j)`` of stamps ``first[i]`` and ``second[j] + offset`` paired as TUM's
+    ``associate.py`` does (see ``tasks.trajectory_metrics.associate``), sorted by ``first``."""
+    ia, ib = trajectory_metrics.associate(np.asarray(first, np.float64), np.asarray(second, np.float64), max_difference, offset)
+    return [(int(i), int(j)) for i, j in zip(ia, ib)]
 
 
 def tum_intrinsics_for(name: str) -> tuple[float, float, float, float]:
