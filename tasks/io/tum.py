@@ -36,7 +36,6 @@ from typing import Optional
 import numpy as np
 
 from tasks import trajectory_metrics
-
 from tasks.camera import PinholeCamera
 from tasks.io import _common as C
 from tasks.io.images import read_color, read_depth
