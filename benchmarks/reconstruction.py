@@ -61,7 +61,8 @@ def main() -> None:
             f"{scene:<30} {name:<28} {fmt(m.get('ate_rmse_m'), 100):>7} {fmt(m.get('ate_vs_reference_rmse_m'), 100):>8} "
             f"{fmt(acc, 100):>7} {fmt(acc / 0.02 if acc is not None else None):>7} "
             f"{fmt(m.get('recon_completeness_m'), 100):>8} {fmt(m.get('recon_fscore'), 1, 3):>6} "
-            f"{m['tracking_lost_frames']:>4} {fmt(m['fps']['tracking'], 1, 1):>7} {fmt(m['fps']['tsdf'], 1, 1):>8}"
+            f"{m['tracking_lost_frames']:>4} {fmt(None if 'GT poses' in name else m['fps']['tracking'], 1, 1):>7} "
+            f"{fmt(m['fps']['tsdf'], 1, 1):>8}"
         )
     print(f"cpu cores: {os.cpu_count()}; fps are per step on this machine, measured when the step was computed")
 

@@ -10,6 +10,7 @@ import json
 import os
 import platform
 import subprocess
+import time
 from importlib import metadata
 from typing import Any, Mapping
 
@@ -25,7 +26,9 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _atomic_write(path: str, write) -> None:
-    tmp = f"{path}.partial-{os.getpid()}"
+    """``write(tmp)`` then rename to ``path``; the extension stays last (Open3D picks formats by it)."""
+    stem, ext = os.path.splitext(path)
+    tmp = f"{stem}.partial-{os.getpid()}{ext}"
     write(tmp)
     os.replace(tmp, path)
 
@@ -44,10 +47,7 @@ def write_mesh_ply(path: str, vertices: np.ndarray, faces: np.ndarray, colors: n
         if not o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False, compressed=False, write_vertex_normals=False):
             raise OSError(f"could not write mesh {tmp}")
 
-    # Open3D picks the format from the extension: keep .ply at the end of the temporary name.
-    tmp = f"{path[:-4]}.partial-{os.getpid()}.ply"
-    write(tmp)
-    os.replace(tmp, path)
+    _atomic_write(path, write)
 
 
 def git_revision() -> str:
@@ -78,8 +78,9 @@ def provenance(cfg) -> dict[str, Any]:
 
 
 def write_run_outputs(
-    ctx: SceneContext, refs: Mapping[str, ArtifactRef], outcomes: Mapping[str, StepOutcome], output_dir: str, wall_seconds: float
+    ctx: SceneContext, refs: Mapping[str, ArtifactRef], outcomes: Mapping[str, StepOutcome], output_dir: str, started: float
 ) -> dict[str, Any]:
+    """Write the run's files; ``started`` (a perf_counter value) dates the run for ``wall_seconds``."""
     store = ctx.store
     fr, po, ts, sc = (store.open(refs[k]) for k in ("frames", "poses", "tsdf", "score"))
     os.makedirs(output_dir, exist_ok=True)
@@ -107,9 +108,9 @@ def write_run_outputs(
             k: {"cached": o.cached, "key": o.ref.key, "uri": o.ref.uri, "compute_seconds": store.open(o.ref).attrs["timings"].get("compute_seconds")}
             for k, o in outcomes.items()
         },
-        "wall_seconds": round(wall_seconds, 3),
         "provenance": provenance(ctx.cfg),
     }
+    metrics["wall_seconds"] = round(time.perf_counter() - started, 3)  # steps + these outputs
     _atomic_write(
         os.path.join(output_dir, "metrics.json"),
         lambda tmp: open(tmp, "w").write(json.dumps(metrics, indent=2, default=_json_default) + "\n"),

@@ -54,7 +54,7 @@ def reconstruct(cfg: DictConfig, output_dir: str, step_runner: StepRunner = _dir
     for name in PIPELINE:
         outcome = step_runner(name, ctx, {u: refs[u] for u in STEPS[name].upstream})
         outcomes[name], refs[name] = outcome, outcome.ref
-    metrics = outputs.write_run_outputs(ctx, refs, outcomes, output_dir, wall_seconds=time.perf_counter() - t0)
+    metrics = outputs.write_run_outputs(ctx, refs, outcomes, output_dir, started=t0)
     return RunResult(output_dir, metrics, outcomes)
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from tasks import mesh_metrics, trajectory_metrics
 from tasks.camera import PinholeCamera, transform
 
-VERSION = "1"
+VERSION = "2"
 
 
 @dataclass
@@ -106,9 +106,9 @@ def score_scene(s: SceneArrays, cfg: dict[str, Any]) -> dict[str, Any]:
         rec = transform(alignment, s.rec_vertices.astype(np.float64))
         points, _ = mesh_metrics.sample_surface(s.gt_vertices, s.gt_faces, float(cfg["gt_density_per_m2"]), int(cfg["seed"]))
         idx = np.flatnonzero(gt_known)[:: max(1, int(cfg["visibility_frame_stride"]))]
-        observed = mesh_metrics.observed_mask(
-            points, s.gt_poses[idx], (s.depth(int(i)) for i in idx), s.camera, float(cfg["visibility_tolerance_m"])
-        )
+        far = float(cfg.get("visibility_max_depth") or np.inf)
+        depths = (np.where(d <= far, d, 0) for d in (s.depth(int(i)) for i in idx))
+        observed = mesh_metrics.observed_mask(points, s.gt_poses[idx], depths, s.camera, float(cfg["visibility_tolerance_m"]))
         r = mesh_metrics.reconstruction_metrics(
             rec, s.rec_faces, s.gt_vertices, s.gt_faces, points[observed], threshold_m=float(cfg["threshold_m"])
         )
