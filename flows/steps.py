@@ -70,18 +70,22 @@ def run_step(step: Step, ctx: SceneContext, upstream: Mapping[str, ArtifactRef])
     """Reuse the step's complete artifact if the store has it, else compute and commit it."""
     t0 = time.perf_counter()
     key = cache_key(step.name, step.version, step.config(ctx.cfg), {n: upstream[n].digest for n in step.upstream})
-    ref = ctx.store.lookup(ctx.dataset, ctx.scene, step.name, key)
-    if ref is not None:
-        log.info("[%s] %-6s cached   (%s)", ctx.scene, step.name, key)
-        return StepOutcome(ref, True, time.perf_counter() - t0)
-    inputs = {n: ctx.store.open(upstream[n]) for n in step.upstream}
-    with ctx.store.writer(ctx.dataset, ctx.scene, step.name, key) as w:
-        step.compute(ctx, inputs, w)
-        _fault_pause(step.name)
-        w.timings["compute_seconds"] = round(time.perf_counter() - t0, 3)
-    seconds = time.perf_counter() - t0
-    log.info("[%s] %-6s computed in %.1f s (%s)", ctx.scene, step.name, seconds, key)
-    return StepOutcome(w.ref, False, seconds)  # type: ignore[attr-defined]
+    names = (ctx.dataset, ctx.scene, step.name, key)
+    ref = ctx.store.lookup(*names)
+    if ref is None:
+        with ctx.store.lock(*names):
+            ref = ctx.store.lookup(*names)  # another process may have finished it while we waited
+            if ref is None:
+                inputs = {n: ctx.store.open(upstream[n]) for n in step.upstream}
+                with ctx.store.writer(*names) as w:
+                    step.compute(ctx, inputs, w)
+                    _fault_pause(step.name)
+                    w.timings["compute_seconds"] = round(time.perf_counter() - t0, 3)
+                seconds = time.perf_counter() - t0
+                log.info("[%s] %-6s computed in %.1f s (%s)", ctx.scene, step.name, seconds, key)
+                return StepOutcome(w.ref, False, seconds)
+    log.info("[%s] %-6s cached   (%s)", ctx.scene, step.name, key)
+    return StepOutcome(ref, True, time.perf_counter() - t0)
 
 
 def _fault_pause(step_name: str) -> None:

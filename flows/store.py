@@ -18,6 +18,8 @@ fsspec URL (``s3://bucket/semrecon``, ``memory://...``).
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -178,7 +180,7 @@ class ArtifactStore:
         refs = []
         for path in sorted(self.fs.glob(pattern)):
             parts = path.rstrip("/").split("/")
-            if _TMP_MARK in parts[-1]:
+            if _TMP_MARK in parts[-1] or parts[-1].endswith(".lock"):
                 continue
             ref = self.lookup(parts[-4], parts[-3], parts[-2], parts[-1][: -len(".zarr")])
             if ref is not None:
@@ -198,6 +200,16 @@ class ArtifactStore:
             w.attrs.update(attrs)
         return w.ref
 
+    def lock(self, dataset: str, scene: str, step: str, key: str):
+        """An exclusive lock on computing one artifact, so concurrent runs compute it once: the
+        second waits, then finds it complete. Local disk: ``fcntl.flock`` on ``<key>.zarr.lock``
+        (released by the kernel if the holder dies). Object stores have no such primitive: there
+        concurrent writers may both compute; the last complete write wins and nothing incomplete
+        is ever read."""
+        if not self.local:
+            return contextlib.nullcontext()
+        return _FileLock(self.path(dataset, scene, step, key) + ".lock")
+
     def remove_leftovers(self, dataset: str | None = None, scene: str | None = None) -> list[str]:
         """Delete temporary and incomplete artifact folders (crashed writers). Returns their paths."""
         pattern = "/".join([self._base, dataset or "*", scene or "*", "*", "*.zarr*"])
@@ -205,10 +217,27 @@ class ArtifactStore:
         for path in self.fs.glob(pattern):
             name = path.rstrip("/").split("/")[-1]
             parts = path.rstrip("/").split("/")
+            if name.endswith(".lock"):
+                continue
             if _TMP_MARK in name or self.lookup(parts[-4], parts[-3], parts[-2], name[: -len(".zarr")]) is None:
                 self.fs.rm(path, recursive=True)
                 removed.append(path)
         return removed
+
+
+class _FileLock:
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __enter__(self) -> "_FileLock":
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        fcntl.flock(self.fd, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        fcntl.flock(self.fd, fcntl.LOCK_UN)
+        os.close(self.fd)
 
 
 class _WriteTransaction:
