@@ -9,6 +9,9 @@ defaults:
   - runner: local
   - _self_
 
+scoring:
+  visibility_max_depth: null  # an external mesh: its fusion depth range is not known
+
 trajectory: null   # TUM text, Redwood .log or ScanNet pose/ folder
 mesh: null         # PLY / OBJ in world coordinates
 
