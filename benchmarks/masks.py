@@ -1,0 +1,238 @@
+"""Consistent 2D semantic masks on synthetic rooms: raw R_rgb vs R* vs propagated, 2D and 3D.
+
+Per scene (``tasks.synthetic``, seeds 100-104 by default, 60 frames at 320x240 and 6 fps, i.e.
+the 10 s / ~3 m walk that a 300-frame 30 fps sequence covers; ``--fps 30`` gives 2 s in which
+the 12 keyframes see nearly the same view), ground-truth poses, keyframes every 5th frame:
+
+* R_rgb: the ``simulated`` segmenter (``tasks.segmenter_sim``, its fixed default strength 0.5
+  unless swept); R_d: ``segment_depth`` with ``normal_smoothing_px=3`` (the default 0 keeps only
+  ~11 % of the pixels on the synthetic Kinect-like depth at 320x240: normals too noisy);
+  R* = ``filter_segmentation``;
+* propagated masks (``tasks.semantic_map``): "paper" = ``PropagationParams.paper()`` (the
+  paper's rules as written, masks on R*), "online" = the defaults, each keyframe as the map stood
+  after it, "final" = the defaults with ``final_pass=True`` (every keyframe relabelled by the
+  final map);
+* 2D: ScanNet-rule mIoU pooled over all keyframes (``tasks.mask_metrics``), coverage, pixel
+  accuracy, cross-view consistency and label switches per instance;
+* 3D: a TSDF mesh of all frames (``tasks.tsdf_mesh``, 2 cm) labelled by ``tasks.label_fusion``
+  (vote counting; Bayes votes beside it) from each set of masks, transferred to the ground-truth vertices (nearest within
+  5 cm; none = unlabelled = error), ScanNet-rule 3D mIoU; 3D instance AP50 / AP25 where the masks
+  carry map object ids; 3D scores only on the ground-truth vertices a keyframe saw (60 frames
+  cover part of each room); "oracle" = the ground-truth 2D labels through the same fusion;
+* the time per keyframe of each step (2 shared cores: indicative only), and a sweep over the
+  simulator's strength printed as a table and plotted to ``--plot``.
+
+Run from the repository root:
+    .venv/bin/python benchmarks/masks.py --plot /tmp/masks_strength.png
+    .venv/bin/python benchmarks/masks.py --fps 30 --strengths 0.5     # the 2-second variant
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from tasks import label_fusion as lf  # noqa: E402
+from tasks.geometric_segmentation import GeometricSegParams, segment_depth  # noqa: E402
+from tasks.mesh_metrics import observed_mask  # noqa: E402
+from tasks.mask_metrics import ConsistencyTracker, MaskScorer, PredictedInstance, instance_ap  # noqa: E402
+from tasks.segmenter_sim import DEFAULT_STRENGTH, SimulatedParams  # noqa: E402
+from tasks.segmenter_sim import VERSION as SIM_VERSION  # noqa: E402
+from tasks.segmenters import SimulatedSegmenter, filter_segmentation, from_ground_truth  # noqa: E402
+from tasks.semantic_map import PropagationParams, propagate  # noqa: E402
+from tasks.semantic_metrics import confusion_matrix, miou, sum_confusions  # noqa: E402
+from tasks.synthetic import SyntheticConfig, open_synthetic_sequence  # noqa: E402
+from tasks.tsdf_mesh import TSDFParams, fuse_tsdf  # noqa: E402
+
+GEO = GeometricSegParams(normal_smoothing_px=3)
+METHODS = ("raw", "filtered", "paper", "online", "final")
+ALL = ("oracle",) + METHODS
+
+
+class Timer:
+    def __init__(self):
+        self.total = defaultdict(float)
+        self.count = defaultdict(int)
+
+    def run(self, name, fn, *args, n=1, **kw):
+        t0 = time.perf_counter()
+        out = fn(*args, **kw)
+        self.total[name] += time.perf_counter() - t0
+        self.count[name] += n
+        return out
+
+    def ms(self, name):
+        return 1e3 * self.total[name] / max(self.count[name], 1)
+
+
+def load_scene(seed, args, timer):
+    """Keyframes (index, labels, instances, depth, pose, R_d), the camera, the TSDF mesh, the GT."""
+    cfg = SyntheticConfig(seed=seed, num_frames=args.frames, width=args.width, height=args.height, fps=args.fps)
+    seq = open_synthetic_sequence(cfg)
+    cam = seq.color_camera
+    kfs, frames = [], []
+    for i in range(len(seq)):
+        f = seq[i]
+        frames.append((f.pose, f.color, f.depth))
+        if i % args.every == 0:
+            dseg = timer.run("R_d segment_depth", segment_depth, f.depth, cam, GEO)
+            kfs.append((i, f.labels, f.instances, f.depth, f.pose, dseg))
+    mesh = fuse_tsdf(frames, cam, TSDFParams(voxel_size=0.02)).mesh
+    gt = seq.ground_truth()
+    # 3D scores on the ground-truth vertices some keyframe saw: the 60 frames cover part of the room
+    obs = observed_mask(gt.vertices, [k[4] for k in kfs], (k[3] for k in kfs), cam, 0.05)
+    return dict(seed=seed, cam=cam, kfs=kfs, mesh=mesh, gt=gt, obs=obs)
+
+
+def evaluate(scenes, strength, timer, with_3d=True, fusion_modes=("count",), methods=METHODS,
+             prop: PropagationParams = PropagationParams()):
+    """Scores of ``methods`` at one strength: {method: {metric: value}}."""
+    sc = {m: MaskScorer() for m in methods}
+    ct = {m: ConsistencyTracker() for m in methods}
+    conf3d = defaultdict(list)
+    ap_scenes = defaultdict(list)
+    sim = SimulatedSegmenter(SimulatedParams(seed=0, strength=strength))
+    for s in scenes:
+        cam, kfs = s["cam"], s["kfs"]
+        raws, filts, oracles = [], [], []
+        for i, lab, ins, dep, pose, dseg in kfs:
+            oracle = from_ground_truth(lab, ins)  # the simulator's input; GT stays out of the map
+            oracles.append(oracle)
+            r = timer.run("R_rgb simulated", sim.corrupt, oracle, dep, i).stripped()
+            raws.append(r)
+            filts.append(timer.run("R* filter", filter_segmentation, r, dseg))
+        ins_ = [(f, k[3], k[4], r) for f, k, r in zip(filts, kfs, raws)]
+        outs = {
+            "paper": timer.run("map paper rules", lambda: list(propagate(ins_, cam, PropagationParams.paper())), n=len(kfs)),
+            "online": timer.run("map online", lambda: list(propagate(ins_, cam, prop)), n=len(kfs)),
+            "final": timer.run("map online + final pass", lambda: list(propagate(ins_, cam, prop, final_pass=True)), n=len(kfs)),
+        }
+        preds = {"oracle": [(o.label_map(), o.probability_map, None) for o in oracles],
+                 "raw": [(r.label_map(), r.probability_map, None) for r in raws],
+                 "filtered": [(f.label_map(), f.probability_map, None) for f in filts]}
+        for k, o in outs.items():
+            preds[k] = [(m.labels, m.probability, m.instances) for m in o]
+        for m in methods:
+            for (lab_map, _, _), k in zip(preds[m], kfs):
+                sc[m].add(k[1], lab_map)
+                ct[m].add(k[1], k[2], lab_map, scene=s["seed"])
+        if not with_3d:
+            continue
+        gt, V, obs = s["gt"], s["mesh"].vertices, s["obs"]
+        for m in methods:
+            for mode in fusion_modes:
+                fp = lf.FusionParams(mode=mode)
+                kf_iter = ((lm, pm, im, k[3], k[4]) for (lm, pm, im), k in zip(preds[m], kfs))
+                fused = timer.run(f"label fusion ({mode})", lf.fuse_labels, V, kf_iter, cam, fp, n=len(kfs))
+                on_gt = lf.transfer_to_vertices(V, fused.labels, gt.vertices, 0.05)
+                conf3d[(m, mode)].append(confusion_matrix(gt.vertex_labels[obs], on_gt[obs]))
+                if m in ("online", "final") and mode == fusion_modes[0]:
+                    gi = lf.transfer_to_vertices(V, fused.instances, gt.vertices[obs], 0.05)
+                    pi = [PredictedInstance(gi == iid, lab, score) for iid, (lab, score, _) in fused.instance_table.items()]
+                    ap_scenes[m].append((gt.vertex_labels[obs], gt.vertex_instances[obs], pi))
+    res = {}
+    for m in methods:
+        r = sc[m].scores()
+        c = ct[m].result()
+        r.update(consistency=c.consistency, switches=c.mean_switches, instances=c.num_instances)
+        for mode in fusion_modes:
+            if conf3d.get((m, mode)):
+                r[f"miou3d_{mode}"] = miou(sum_confusions(conf3d[(m, mode)]))
+        if ap_scenes.get(m):
+            a = instance_ap(ap_scenes[m])
+            r.update(ap50=a["ap50"], ap25=a["ap25"])
+        res[m] = r
+    return res
+
+
+def fmt(x, pct=True):
+    if x is None or (isinstance(x, float) and np.isnan(x)):
+        return "-"
+    return f"{100 * x:.1f}" if pct else f"{x:.2f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--fps", type=float, default=6.0)
+    ap.add_argument("--every", type=int, default=5, help="keyframe every n-th frame")
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--strengths", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0])
+    ap.add_argument("--plot", type=str, default="", help="PNG path of the strength curve")
+    ap.add_argument("--no-3d", action="store_true", help="skip the mesh, label fusion and 3D scores")
+    args = ap.parse_args()
+
+    timer = Timer()
+    t0 = time.perf_counter()
+    scenes = [load_scene(s, args, timer) for s in args.seeds]
+    nkf = sum(len(s["kfs"]) for s in scenes)
+    print(f"{len(scenes)} synthetic scenes (seeds {args.seeds}), {args.frames} frames {args.width}x{args.height} "
+          f"at {args.fps:g} fps, keyframes every {args.every}th ({nkf} in all), ground-truth poses; "
+          f"simulated segmenter v{SIM_VERSION}; scenes rendered + meshed in {time.perf_counter() - t0:.0f} s")
+
+    default = DEFAULT_STRENGTH
+    with_3d = not args.no_3d
+    res = evaluate(scenes, default, timer, with_3d, fusion_modes=("count", "bayes") if with_3d else (), methods=ALL)
+    print(f"\nAt the default strength {default} (2D pooled over {nkf} keyframes; %):")
+    head = f"{'masks':<10}{'mIoU':>7}{'cover':>7}{'pixAcc':>7}{'consist':>8}{'switch':>7}{'inst':>5}"
+    if with_3d:
+        head += f"{'3D mIoU':>8}{'(bayes)':>8}{'AP50':>6}{'AP25':>6}"
+    print(head)
+    for m in ALL:
+        r = res[m]
+        line = (f"{m:<10}{fmt(r['miou']):>7}{fmt(r['coverage']):>7}{fmt(r['overall_accuracy']):>7}"
+                f"{fmt(r['consistency']):>8}{fmt(r['switches'], False):>7}{r['instances']:>5}")
+        if with_3d:
+            line += (f"{fmt(r.get('miou3d_count')):>8}{fmt(r.get('miou3d_bayes')):>8}"
+                     f"{fmt(r.get('ap50')):>6}{fmt(r.get('ap25')):>6}")
+        print(line)
+    gain = {m: 100 * (res[m]["miou"] - res["raw"]["miou"]) for m in ("online", "final")}
+    print(f"target: propagated - raw >= +10.0 2D mIoU points and consistency >= 95.0: "
+          f"online {gain['online']:+.1f} / {fmt(res['online']['consistency'])}, "
+          f"final {gain['final']:+.1f} / {fmt(res['final']['consistency'])}")
+
+    print("\nTime per keyframe (ms; 2 shared cores, indicative):")
+    for name in sorted(timer.total):
+        print(f"  {name:<28}{timer.ms(name):>8.1f}")
+
+    curve = {}
+    for s in args.strengths:
+        curve[s] = res if s == default else evaluate(scenes, s, Timer(), with_3d=False)
+    print("\nStrength sweep (2D mIoU % / consistency %):")
+    print(f"{'strength':<9}" + "".join(f"{m:>16}" for m in METHODS))
+    for s, r in curve.items():
+        print(f"{s:<9.2f}" + "".join(f"{fmt(r[m]['miou']):>8}/{fmt(r[m]['consistency']):>7}" for m in METHODS))
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        xs = list(curve)
+        for m in METHODS:
+            axes[0].plot(xs, [100 * curve[s][m]["miou"] for s in xs], marker="o", label=m)
+            axes[1].plot(xs, [100 * curve[s][m]["consistency"] for s in xs], marker="o", label=m)
+        axes[0].set(xlabel="simulator strength", ylabel="2D mIoU (%)", title="2D mIoU (ScanNet rules)")
+        axes[1].set(xlabel="simulator strength", ylabel="consistency (%)", title="cross-view consistency")
+        axes[0].legend()
+        fig.tight_layout()
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.plot, dpi=100)
+        print(f"plot -> {args.plot}")
+    print(f"total {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
