@@ -5,6 +5,8 @@ defaults:
   - tracker: rgbd_odometry
   - keyframes: motion
   - tsdf: default
+  - segmenter: simulated
+  - masks: default
   - scoring: default
   - paths: default
   - runner: local

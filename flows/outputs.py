@@ -102,6 +102,7 @@ def write_run_outputs(
         "tsdf_integrated_frames": int(ts.attrs["num_integrated"]),
         "mesh_vertices": int(ts["vertices"].shape[0]),
         **dict(sc.attrs["metrics"]),
+        **(dict(store.open(refs["mask_score"]).attrs["metrics"]) if "mask_score" in refs else {"semantic_steps": "not run (no 2D labels or segmenter=none)"}),
         "timings_s": {k: round(o.seconds, 3) for k, o in outcomes.items()},
         "fps": {"tracking": po.attrs["timings"].get("fps"), "tsdf": ts.attrs["timings"].get("fps")},
         "steps": {

@@ -18,12 +18,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from flows import config as _config  # noqa: F401  (registers the resolvers)
 from flows import datasets, outputs
-from flows.steps import STEPS, SceneContext, StepOutcome, run_step
+from flows.semantic_steps import SEMANTIC_STEPS
+from flows.steps import GEOMETRY_STEPS, SceneContext, StepOutcome, run_step
 from flows.store import ArtifactRef, ArtifactStore
 
 log = logging.getLogger("semrecon")
 
-PIPELINE = ("frames", "poses", "tsdf", "score")
+STEPS = {s.name: s for s in (*GEOMETRY_STEPS, *SEMANTIC_STEPS)}
 
 StepRunner = Callable[[str, SceneContext, dict[str, ArtifactRef]], StepOutcome]
 
@@ -51,9 +52,15 @@ def reconstruct(cfg: DictConfig, output_dir: str, step_runner: StepRunner = _dir
     )
     outcomes: dict[str, StepOutcome] = {}
     refs: dict[str, ArtifactRef] = {}
-    for name in PIPELINE:
-        outcome = step_runner(name, ctx, {u: refs[u] for u in STEPS[name].upstream})
-        outcomes[name], refs[name] = outcome, outcome.ref
+    for step in GEOMETRY_STEPS:
+        outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
+        outcomes[step.name], refs[step.name] = outcome, outcome.ref
+    # The 2D semantic steps need a segmenter; the oracle and simulated ones are built from the
+    # dataset's 2D labels, so without labels (or with segmenter=none) they are not run.
+    if cfg.segmenter.backend != "none" and ctx.store.open(refs["frames"]).attrs["has_labels"]:
+        for step in SEMANTIC_STEPS:
+            outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
+            outcomes[step.name], refs[step.name] = outcome, outcome.ref
     metrics = outputs.write_run_outputs(ctx, refs, outcomes, output_dir, started=t0)
     return RunResult(output_dir, metrics, outcomes)
 

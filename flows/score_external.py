@@ -9,7 +9,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from flows import datasets
-from flows.steps import STEPS, SceneContext, read_camera, run_step
+from flows.steps import GEOMETRY_STEPS, SceneContext, read_camera, run_step
 from flows.store import ArtifactStore
 from tasks import scoring as scoring_task
 from tasks.io.trajectory import read_trajectory
@@ -31,7 +31,7 @@ def score_external(cfg: DictConfig, output_dir: str) -> dict:
     if not cfg.trajectory and not cfg.mesh:
         raise ValueError("semrecon score needs trajectory=<file> and/or mesh=<file>")
     ctx = SceneContext(ArtifactStore(cfg.paths.store), str(cfg.dataset.name), datasets.scene_id(cfg.dataset), cfg, bool(cfg.runner.progress))
-    fr = ctx.store.open(run_step(STEPS["frames"], ctx, {}).ref)
+    fr = ctx.store.open(run_step(GEOMETRY_STEPS[0], ctx, {}).ref)
     stamps, gt = fr["timestamps"][:], fr["gt_poses"][:]
     if cfg.trajectory:
         file_stamps, file_poses = read_trajectory(cfg.trajectory)

@@ -255,12 +255,9 @@ def compute_score(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
     w.attrs["metrics"] = scoring_task.score_scene(arrays, OmegaConf.to_container(ctx.cfg.scoring, resolve=True))
 
 
-STEPS: dict[str, Step] = {
-    s.name: s
-    for s in (
-        Step("frames", frames_task.VERSION, ("dataset",), (), compute_frames),
-        Step("poses", f"{tracking_task.VERSION}.{keyframes_task.VERSION}", ("tracker", "keyframes"), ("frames",), compute_poses),
-        Step("tsdf", tsdf_task.VERSION, ("tsdf",), ("frames", "poses"), compute_tsdf),
-        Step("score", scoring_task.VERSION, ("scoring",), ("frames", "poses", "tsdf"), compute_score),
-    )
-}
+GEOMETRY_STEPS = (
+    Step("frames", frames_task.VERSION, ("dataset",), (), compute_frames),
+    Step("poses", f"{tracking_task.VERSION}.{keyframes_task.VERSION}", ("tracker", "keyframes"), ("frames",), compute_poses),
+    Step("tsdf", tsdf_task.VERSION, ("tsdf",), ("frames", "poses"), compute_tsdf),
+    Step("score", scoring_task.VERSION, ("scoring",), ("frames", "poses", "tsdf"), compute_score),
+)

@@ -33,7 +33,9 @@ def test_second_identical_run_computes_nothing_and_reproduces_the_artifacts(pref
 def test_changing_the_voxel_size_recomputes_tsdf_and_score_but_not_the_poses(small_cfg, tmp_path):
     a = reconstruct(small_cfg(), str(tmp_path / "a")).metrics
     b = reconstruct(small_cfg("tsdf.voxel_size=0.04"), str(tmp_path / "b")).metrics
-    assert {k: v["cached"] for k, v in b["steps"].items()} == {"frames": True, "poses": True, "tsdf": False, "score": False}
+    assert {k: v["cached"] for k, v in b["steps"].items()} == {
+        "frames": True, "poses": True, "tsdf": False, "score": False, "segment": True, "masks": True, "mask_score": True,
+    }  # fmt: skip
     assert a["steps"]["poses"]["uri"] == b["steps"]["poses"]["uri"]
     assert a["steps"]["tsdf"]["uri"] != b["steps"]["tsdf"]["uri"]
     assert b["mesh_vertices"] < a["mesh_vertices"]
@@ -66,4 +68,23 @@ def test_the_store_lists_what_the_run_produced(small_cfg, tmp_path):
     cfg = small_cfg()
     reconstruct(cfg, str(tmp_path / "run"))
     store = ArtifactStore(cfg.paths.store)
-    assert [r.step for r in store.list(dataset="synthetic", scene="room0000")] == sorted(["frames", "poses", "score", "tsdf"])
+    steps = ["frames", "poses", "tsdf", "score", "segment", "masks", "mask_score"]
+    assert [r.step for r in store.list(dataset="synthetic", scene="room0000")] == sorted(steps)
+
+
+def test_a_mask_threshold_sweep_recomputes_only_the_masks_and_their_scores(small_cfg, tmp_path):
+    kf = ["keyframes=every_n", "keyframes.every_n=4"]
+    a = reconstruct(small_cfg(*kf), str(tmp_path / "a")).metrics
+    b = reconstruct(small_cfg(*kf, "masks.t_iou=0.3"), str(tmp_path / "b")).metrics
+    computed = {k for k, v in b["steps"].items() if not v["cached"]}
+    # mask_score is reused too when the new masks come out byte-identical (content digests)
+    assert "masks" in computed and computed <= {"masks", "mask_score"}
+    assert b["mask_keyframes"] == 4
+    for key in ("mask_miou_raw", "mask_miou_filtered", "mask_miou_consistent", "mask_coverage_consistent"):
+        assert 0 <= b[key] <= 1
+    assert a["mask_miou_raw"] == b["mask_miou_raw"]
+
+
+def test_without_2d_labels_or_with_segmenter_none_the_semantic_steps_do_not_run(small_cfg, tmp_path):
+    m = reconstruct(small_cfg("segmenter=none"), str(tmp_path / "a")).metrics
+    assert "masks" not in m["steps"] and m["semantic_steps"].startswith("not run")

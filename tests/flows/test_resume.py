@@ -43,15 +43,17 @@ def test_sigkill_in_the_middle_of_the_tsdf_step_then_rerun(tmp_path, small_cfg):
     assert [r.step for r in store.list()] == ["frames", "poses"]  # the killed step left nothing complete
 
     resumed = reconstruct(small_cfg(), str(tmp_path / "resumed")).metrics
-    assert {k: v["cached"] for k, v in resumed["steps"].items()} == {"frames": True, "poses": True, "tsdf": False, "score": False}
+    cached = {k: v["cached"] for k, v in resumed["steps"].items()}
+    assert cached == {"frames": True, "poses": True, "tsdf": False, "score": False, "segment": False, "masks": False, "mask_score": False}
     assert not glob.glob(str(store_dir / "synthetic/room0000/tsdf/*.partial-*"))  # replaced, not kept
 
     clean = reconstruct(small_cfg(f"paths.store={tmp_path / 'clean'}"), str(tmp_path / "clean_out")).metrics
     a, b = ArtifactStore(str(store_dir)), ArtifactStore(str(tmp_path / "clean"))
     ga = {r.step: a.open(r) for r in a.list()}
     gb = {r.step: b.open(r) for r in b.list()}
-    # frames are deterministic: bitwise equal (same content digest)
-    assert ga["frames"].attrs["digest"] == gb["frames"].attrs["digest"]
+    # frames and the semantic masks are deterministic: bitwise equal (same content digests)
+    for step in ("frames", "segment", "masks"):
+        assert ga[step].attrs["digest"] == gb[step].attrs["digest"], step
     # Open3D's odometry and VoxelBlockGrid run multi-threaded reductions and hash maps, so poses are
     # compared to 1e-6 and mesh vertices by content (sorted), not bitwise.
     np.testing.assert_allclose(ga["poses"]["poses"][:], gb["poses"]["poses"][:], atol=1e-6)

@@ -1,0 +1,13 @@
+# R_d, R* and the sparse semantic object map (tasks/geometric_segmentation.py, tasks/segmenters.py,
+# tasks/semantic_map.py). t_iou / t_p1 / t_p2 as the paper; the other rules are the tuning measured
+# by benchmarks/masks.py (see tasks/semantic_objects.py:PropagationParams).
+t_iou: 0.4
+t_p1: 0.9
+t_p2: 0.7
+voxel_size_m: 0.05
+rule: evidence         # evidence (tuned) | paper (the rules as written)
+final_pass: true       # relabel every keyframe with the finished map (offline use)
+geometric:
+  normal_smoothing_px: 3  # the module default 0 keeps ~11 % of pixels on noisy 320x240 depth
+filter:
+  min_support_share: 0.1

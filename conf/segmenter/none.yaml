@@ -1,0 +1,2 @@
+# No learned segmentation: the 2D semantic steps are not run.
+backend: none

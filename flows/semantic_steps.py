@@ -1,0 +1,124 @@
+"""The cached 2D semantic steps: ``segment`` (R_rgb, R_p per keyframe) and ``masks`` (R_d, R* and
+propagation through the sparse semantic object map), plus ``mask_score`` (2D scores against the
+dataset's labels). They run when the frames carry 2D labels (the ``oracle`` and ``simulated``
+segmenters are built from them); the label-fusion mesh and the network come next.
+
+Per-keyframe detection tables (K_i + 1 classes and scores) are stored flat with offsets, so the
+artifact stays a handful of Zarr arrays.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+import zarr
+from omegaconf import OmegaConf
+
+from flows.steps import SceneContext, Step, read_camera
+from flows.store import ArtifactWriter
+from tasks import geometric_segmentation as geoseg
+from tasks import mask_metrics, segmenter_sim, segmenters, semantic_map, semantic_objects
+from tasks.semantic_objects import PropagationParams
+from tasks.sequence import Frame
+
+
+def _keyframe(fr: zarr.Group, i: int) -> Frame:
+    return Frame(int(i), float(fr["timestamps"][i]), fr["color"][i], fr["depth"][i], None, fr["labels"][i], fr["instances"][i])
+
+
+def compute_segment(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
+    fr, po = inputs["frames"], inputs["poses"]
+    if not fr.attrs["has_labels"]:
+        raise ValueError(f"segmenter={ctx.cfg.segmenter.backend}: {ctx.dataset}/{ctx.scene} has no 2D labels to build it from")
+    params = OmegaConf.to_container(ctx.cfg.segmenter, resolve=True)
+    seg = segmenters.make_segmenter(params.pop("backend"), **params)
+    keys = po["keyframes"][:]
+    cam = read_camera(fr)
+    w.create("instance_map", (len(keys), cam.height, cam.width), np.int32)
+    w.create("probability_map", (len(keys), cam.height, cam.width), np.float32)
+    classes, scores, offsets = [], [], [0]
+    with ctx.bar(len(keys), "segment") as bar:
+        for k, i in enumerate(keys):
+            r = seg(_keyframe(fr, i))
+            w.append("instance_map", k, r.instance_map)
+            w.append("probability_map", k, r.probability_map)
+            classes.append(r.classes), scores.append(r.scores), offsets.append(offsets[-1] + len(r.classes))
+            bar.update(1)
+    w.put("keyframes", keys)
+    w.put("classes", np.concatenate(classes).astype(np.uint16) if classes else np.zeros(0, np.uint16))
+    w.put("scores", np.concatenate(scores).astype(np.float32) if scores else np.zeros(0, np.float32))
+    w.put("offsets", np.asarray(offsets, np.int64))
+
+
+def read_segmentation(g: zarr.Group, k: int) -> segmenters.SegmentationResult:
+    a, b = g["offsets"][k], g["offsets"][k + 1]
+    return segmenters.SegmentationResult(g["instance_map"][k], g["classes"][a:b], g["scores"][a:b], g["probability_map"][k])
+
+
+def compute_masks(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
+    fr, po, sg = inputs["frames"], inputs["poses"], inputs["segment"]
+    m = OmegaConf.to_container(ctx.cfg.masks, resolve=True)
+    geo = geoseg.GeometricSegParams(**m.pop("geometric"))
+    filt = segmenters.FilterParams(**m.pop("filter"))
+    final_pass = bool(m.pop("final_pass"))
+    params = PropagationParams(**m)
+    cam = read_camera(fr)
+    keys, poses = sg["keyframes"][:], po["poses"][:]
+    shape = (len(keys), cam.height, cam.width)
+    for name, dtype in (("filtered_labels", np.uint16), ("labels", np.uint16), ("instances", np.int32), ("probability", np.float32)):
+        w.create(name, shape, dtype)
+
+    def keyframes():
+        with ctx.bar(len(keys), "masks") as bar:
+            for k, i in enumerate(keys):
+                raw = read_segmentation(sg, k)
+                depth = fr["depth"][i]
+                filtered = segmenters.filter_segmentation(raw, geoseg.segment_depth(depth, cam, geo), filt)
+                w.append("filtered_labels", k, filtered.label_map())
+                bar.update(1)
+                yield filtered, depth, poses[i], raw
+
+    # The propagation reads segmentations, depth and poses only: never the frames' labels.
+    for k, out in enumerate(semantic_map.propagate(keyframes(), cam, params, final_pass=final_pass)):
+        w.append("labels", k, out.labels)
+        w.append("instances", k, out.instances)
+        w.append("probability", k, out.probability)
+    w.put("keyframes", keys)
+
+
+def compute_mask_score(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
+    fr, sg, ms = inputs["frames"], inputs["segment"], inputs["masks"]
+    scorers = {name: mask_metrics.MaskScorer() for name in ("raw", "filtered", "consistent")}
+    trackers = {name: mask_metrics.ConsistencyTracker() for name in ("raw", "consistent")}
+    for k, i in enumerate(sg["keyframes"][:]):
+        gt, gi = fr["labels"][i], fr["instances"][i]
+        preds = {"raw": read_segmentation(sg, k).label_map(), "filtered": ms["filtered_labels"][k], "consistent": ms["labels"][k]}
+        for name, pred in preds.items():
+            scorers[name].add(gt, pred)
+            if name in trackers:
+                trackers[name].add(gt, gi, pred)
+    out = {}
+    for name, s in scorers.items():
+        sc = s.scores()
+        out[f"mask_miou_{name}"], out[f"mask_coverage_{name}"] = _number(sc["miou"]), _number(sc["coverage"])
+    cons = trackers["consistent"].result()
+    out.update(
+        mask_consistency=_number(cons.consistency),  # None: no instance observed in 2+ keyframes
+        mask_label_switches=_number(cons.mean_switches),
+        mask_consistency_raw=_number(trackers["raw"].result().consistency),
+        mask_keyframes=int(sg["keyframes"].shape[0]),
+    )
+    w.attrs["metrics"] = out
+
+
+def _number(x) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+SEMANTIC_STEPS = (
+    Step("segment", f"{segmenters.VERSION}.{segmenter_sim.VERSION}", ("segmenter",), ("frames", "poses"), compute_segment),
+    Step("masks", f"{semantic_map.VERSION}.{semantic_objects.VERSION}.{geoseg.VERSION}", ("masks",),
+         ("frames", "poses", "segment"), compute_masks),  # fmt: skip
+    Step("mask_score", mask_metrics.VERSION, (), ("frames", "segment", "masks"), compute_mask_score),
+)
