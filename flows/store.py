@@ -27,7 +27,7 @@ import shutil
 import socket
 import uuid
 from dataclasses import dataclass
-from typing import Any, Iterator, Mapping
+from typing import Any, Mapping
 
 import fsspec
 import numpy as np
@@ -325,8 +325,3 @@ def _async_fs(fs: fsspec.AbstractFileSystem):
 
     return AsyncFileSystemWrapper(fs, asynchronous=True)
 
-
-def iter_rows(array: zarr.Array, indices: Iterator[int] | None = None) -> Iterator[np.ndarray]:
-    """Rows (frames) of a Zarr array one at a time, so a step streams instead of loading all."""
-    for i in indices if indices is not None else range(array.shape[0]):
-        yield array[i]
