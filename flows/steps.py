@@ -49,7 +49,7 @@ class SceneContext:
 @dataclass(frozen=True)
 class Step:
     name: str
-    version: str
+    version: str | Callable[[DictConfig], str]  # a callable when the version depends on the config
     config_keys: tuple[str, ...]
     upstream: tuple[str, ...]
     compute: Callable[[SceneContext, Mapping[str, zarr.Group], ArtifactWriter], None] = field(repr=False)
@@ -57,6 +57,9 @@ class Step:
     def config(self, cfg: DictConfig) -> dict[str, Any]:
         """The config subtrees this step reads (what goes into its cache key)."""
         return {k: OmegaConf.to_container(OmegaConf.select(cfg, k), resolve=True) for k in self.config_keys}
+
+    def version_for(self, cfg: DictConfig) -> str:
+        return self.version(cfg) if callable(self.version) else self.version
 
 
 @dataclass(frozen=True)
@@ -69,7 +72,7 @@ class StepOutcome:
 def run_step(step: Step, ctx: SceneContext, upstream: Mapping[str, ArtifactRef]) -> StepOutcome:
     """Reuse the step's complete artifact if the store has it, else compute and commit it."""
     t0 = time.perf_counter()
-    key = cache_key(step.name, step.version, step.config(ctx.cfg), {n: upstream[n].digest for n in step.upstream})
+    key = cache_key(step.name, step.version_for(ctx.cfg), step.config(ctx.cfg), {n: upstream[n].digest for n in step.upstream})
     names = (ctx.dataset, ctx.scene, step.name, key)
     ref = ctx.store.lookup(*names)
     if ref is None:
@@ -170,6 +173,20 @@ def read_camera(frames: zarr.Group) -> PinholeCamera:
     return PinholeCamera.from_dict(frames.attrs["camera"])
 
 
+def _odometry():
+    return tracking_task.OdometryParams, tracking_task.track_rgbd_odometry, "odometry"
+
+
+def _icp():
+    from tasks import icp_tracker  # numba kernels: imported only when used
+
+    return icp_tracker.ICPParams, icp_tracker.track_icp, "icp"
+
+
+# RGB-D trackers: method -> (params dataclass, track function, config subtree), built lazily.
+_TRACKERS = {"rgbd_odometry": _odometry, "icp": _icp}
+
+
 # -- poses ----------------------------------------------------------------------------------------
 def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
     fr = inputs["frames"]
@@ -190,16 +207,17 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
             fr["timestamps"][:], stamps, file_poses, tcfg.max_difference_s, source=str(tcfg.path)
         )
         poses[~valid] = np.nan
-    elif tcfg.method == "rgbd_odometry":
-        params = tracking_task.OdometryParams(**{k: v for k, v in OmegaConf.to_container(tcfg.odometry).items()})
+    elif tcfg.method in _TRACKERS:
+        params_cls, track, subtree = _TRACKERS[tcfg.method]()
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in OmegaConf.to_container(tcfg[subtree]).items()}
         frames_iter = ((bool(valid[i]), fr["color"][i], fr["depth"][i]) for i in range(n))
         with ctx.bar(n, "tracking") as bar:
-            res = tracking_task.track_rgbd_odometry(frames_iter, n, read_camera(fr), params, progress=bar.update)
+            res = track(frames_iter, n, read_camera(fr), params_cls(**values), progress=bar.update)
         poses, lost = res.poses, res.lost
         w.put("fitness", res.fitness.astype(np.float32))
         w.put("frame_seconds", res.seconds.astype(np.float32))
     else:
-        raise ValueError(f"tracker.method must be rgbd_odometry, groundtruth or file, got {tcfg.method!r}")
+        raise ValueError(f"tracker.method must be one of {sorted(_TRACKERS) + ['groundtruth', 'file']}, got {tcfg.method!r}")
     seconds = time.perf_counter() - t0
     k = ctx.cfg.keyframes
     keys = keyframes_task.select_keyframes(poses, k.mode, k.every_n, k.min_translation_m, k.min_rotation_deg)
@@ -209,6 +227,15 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
     tracked = int(np.all(np.isfinite(poses.reshape(n, -1)), axis=1).sum())
     w.attrs.update(method=str(tcfg.method), tracked_frames=tracked, lost_frames=int(lost.sum()))
     w.timings.update(tracking_seconds=seconds, fps=(tracked / seconds) if seconds > 0 else None)
+
+
+def _poses_version(cfg: DictConfig) -> str:
+    version = f"{tracking_task.VERSION}.{keyframes_task.VERSION}"
+    if cfg.tracker.method == "icp":
+        from tasks import icp_tracker
+
+        version += f".icp{icp_tracker.VERSION}"
+    return version
 
 
 # -- tsdf -----------------------------------------------------------------------------------------
@@ -257,7 +284,7 @@ def compute_score(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
 
 GEOMETRY_STEPS = (
     Step("frames", frames_task.VERSION, ("dataset",), (), compute_frames),
-    Step("poses", f"{tracking_task.VERSION}.{keyframes_task.VERSION}", ("tracker", "keyframes"), ("frames",), compute_poses),
+    Step("poses", _poses_version, ("tracker", "keyframes"), ("frames",), compute_poses),
     Step("tsdf", tsdf_task.VERSION, ("tsdf",), ("frames", "poses"), compute_tsdf),
     Step("score", scoring_task.VERSION, ("scoring",), ("frames", "poses", "tsdf"), compute_score),
 )

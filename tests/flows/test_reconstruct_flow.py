@@ -88,3 +88,10 @@ def test_a_mask_threshold_sweep_recomputes_only_the_masks_and_their_scores(small
 def test_without_2d_labels_or_with_segmenter_none_the_semantic_steps_do_not_run(small_cfg, tmp_path):
     m = reconstruct(small_cfg("segmenter=none"), str(tmp_path / "a")).metrics
     assert "masks" not in m["steps"] and m["semantic_steps"].startswith("not run")
+
+
+def test_the_icp_tracker_runs_in_the_flow_and_is_keyed_by_its_own_version(small_cfg, tmp_path):
+    m = reconstruct(small_cfg("tracker=icp"), str(tmp_path / "run")).metrics
+    assert m["tracked_frames"] == 16 and m["ate_rmse_m"] < 0.02
+    odo = reconstruct(small_cfg(), str(tmp_path / "odo")).metrics
+    assert m["steps"]["poses"]["key"] != odo["steps"]["poses"]["key"]

@@ -1,0 +1,14 @@
+# Depth-only coarse-to-fine point-to-plane ICP, frame-to-keyframe, numba kernels (tasks/icp_tracker.py).
+# Every field of tasks.icp_tracker.ICPParams can be set here; the defaults are documented there.
+method: icp
+icp:
+  pyramid_levels: 3
+  finest_downsample: 1       # 640x480 input is tracked at 320x240
+  iterations: [10, 6, 4]     # coarse to fine
+  huber_m: 0.01
+  depth_max_m: 5.0
+  keyframe_translation_m: 0.20
+  keyframe_rotation_deg: 20.0
+  keyframe_min_overlap: 0.5
+  manhattan_weight: 0.0      # Manhattan rotation prior (0 = off)
+  num_threads: 1

@@ -1,0 +1,340 @@
+"""Numba kernels of the ICP tracker (``tasks.icp_tracker``): per-row sums of the Gauss-Newton
+normal equations of point-to-plane ICP and of the optional photometric term. The kernels that
+build the frame pyramid are in ``tasks.icp_frames``.
+
+Conventions: ``tasks.camera`` (pixel centres at integer coordinates, z-depth in metres, 0 =
+invalid). Vertex maps are (H, W, 3) float32 camera-frame points with z = 0 where invalid; normal
+maps are (H, W, 3) float32 unit normals facing the camera, (0, 0, 0) where invalid. Kernels never
+use NaN as a marker: they are compiled with ``fastmath``, which may assume there is none.
+
+The normal-equation kernels write one row of partial sums per image row (``rows_out``, shape
+(H, NSUM)): each row is summed by one thread, so the parallel loop needs no reduction and the
+result does not depend on the thread count. Column layout: 0-20 the upper triangle of the 6x6
+``J^T W J`` (row-major), 21-26 ``J^T W r``, 27 ``sum w r^2``, 28 number of inliers, 29 ``sum w``,
+30 number of source pixels tried (valid vertex), 31 ``sum r^2`` of inliers, 32 number of source
+pixels that land on a valid reference pixel (the overlap, before the residual gates). Sums are
+kept in scalars, not an array: the accumulation then stays in registers.
+
+Compilation: the first call of each kernel compiles it (all of them: ~8-20 s on 2 cores); after
+that they load from the on-disk cache (``cache=True``, ~0.1 s each). Unless ``NUMBA_CACHE_DIR`` is
+set, the cache goes to ``.numba_cache/`` at the project root (git-ignored), so tests, CI and the
+flows share it; CI can keep that folder between runs. Importing this module sets that default,
+so it must be imported before numba is (``tasks.icp_frames`` imports it first for that reason).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def _default_cache_dir() -> None:
+    # Must run before numba is imported (numba reads NUMBA_CACHE_DIR once, at import); when it was
+    # imported already, numba.config.CACHE_DIR is set below instead.
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    root = Path(__file__).resolve().parents[1]
+    if (root / "pyproject.toml").is_file() and os.access(root, os.W_OK):
+        os.environ["NUMBA_CACHE_DIR"] = str(root / ".numba_cache")
+
+
+_default_cache_dir()
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+from numba import njit, prange  # noqa: E402
+
+if not numba.config.CACHE_DIR and os.environ.get("NUMBA_CACHE_DIR"):
+    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+
+NSUM = 33
+OPTS = dict(cache=True, fastmath=True, nogil=True)  # every kernel of the tracker
+
+
+@njit(parallel=True, **OPTS)
+def icp_normal_equations(
+    srcV, srcN, n_shift, refV, refN, fx, fy, cx, cy, T, max_dist, min_normal_cos, huber, weight_power, stride, rows_out
+):
+    """Per-row sums of the point-to-plane normal equations for ``T`` (source -> reference 4x4).
+
+    Source pixel p (every ``stride``-th row and column) maps to q = T p, which is projected into
+    the reference and paired with the reference vertex v and normal n at the nearest pixel
+    (projective data association). Residual r = n . (q - v); Jacobian for the left update
+    T <- exp(xi) T, xi = (translation, rotation): J = (n, q x n). Pairs are rejected when |r| >
+    ``max_dist`` or when the rotated source normal and n differ by more than ``acos(
+    min_normal_cos)``; the source normal of pixel (v, u) is ``srcN[v >> n_shift, u >> n_shift]``,
+    so a coarser level's normals can stand in (they cost a quarter). Weight: Huber(r, ``huber``)
+    times (1 / z)^``weight_power`` (z of the source point: depth noise grows with z).
+    """
+    H, W = refV.shape[0], refV.shape[1]
+    hs, ws = srcV.shape[0], srcV.shape[1]
+    hn, wn = srcN.shape[0], srcN.shape[1]
+    r00, r01, r02, t0 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+    r10, r11, r12, t1 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+    r20, r21, r22, t2 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
+    nrows = rows_out.shape[0]
+    for row in prange(nrows):
+        h00 = h01 = h02 = h03 = h04 = h05 = h11 = h12 = h13 = h14 = h15 = 0.0
+        h22 = h23 = h24 = h25 = h33 = h34 = h35 = h44 = h45 = h55 = 0.0
+        g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+        swrr = nin = sw = ntried = srr = nover = 0.0
+        v = row * stride
+        if v < hs:
+            for u in range(0, ws, stride):
+                pz = srcV[v, u, 2]
+                if pz <= 0.0:
+                    continue
+                ntried += 1.0
+                px = srcV[v, u, 0]
+                py = srcV[v, u, 1]
+                qx = r00 * px + r01 * py + r02 * pz + t0
+                qy = r10 * px + r11 * py + r12 * pz + t1
+                qz = r20 * px + r21 * py + r22 * pz + t2
+                if qz <= 1e-6:
+                    continue
+                iz = 1.0 / qz
+                fu = fx * qx * iz + cx + 0.5
+                fv = fy * qy * iz + cy + 0.5
+                if fu < 0.0 or fv < 0.0 or fu >= W or fv >= H:
+                    continue
+                iu = int(fu)
+                iv = int(fv)
+                nx = refN[iv, iu, 0]
+                ny = refN[iv, iu, 1]
+                nz = refN[iv, iu, 2]
+                if nx == 0.0 and ny == 0.0 and nz == 0.0:
+                    continue
+                nover += 1.0
+                r = nx * (qx - refV[iv, iu, 0]) + ny * (qy - refV[iv, iu, 1]) + nz * (qz - refV[iv, iu, 2])
+                if abs(r) > max_dist:
+                    continue
+                if min_normal_cos > -1.0:
+                    nv_ = min(v >> n_shift, hn - 1)
+                    nu_ = min(u >> n_shift, wn - 1)
+                    sx = srcN[nv_, nu_, 0]
+                    sy = srcN[nv_, nu_, 1]
+                    sz = srcN[nv_, nu_, 2]
+                    if sx == 0.0 and sy == 0.0 and sz == 0.0:
+                        continue
+                    c = nx * (r00 * sx + r01 * sy + r02 * sz) + ny * (r10 * sx + r11 * sy + r12 * sz) + nz * (
+                        r20 * sx + r21 * sy + r22 * sz
+                    )
+                    if c < min_normal_cos:
+                        continue
+                w = 1.0
+                ar = abs(r)
+                if ar > huber:
+                    w = huber / ar
+                if weight_power == 2.0:  # the default; pow() would cost as much as the rest
+                    w /= pz * pz
+                elif weight_power != 0.0:
+                    w *= pz ** (-weight_power)
+                j0 = nx
+                j1 = ny
+                j2 = nz
+                j3 = qy * nz - qz * ny
+                j4 = qz * nx - qx * nz
+                j5 = qx * ny - qy * nx
+                wj0 = w * j0
+                wj1 = w * j1
+                wj2 = w * j2
+                wj3 = w * j3
+                wj4 = w * j4
+                wj5 = w * j5
+                h00 += wj0 * j0; h01 += wj0 * j1; h02 += wj0 * j2; h03 += wj0 * j3; h04 += wj0 * j4; h05 += wj0 * j5
+                h11 += wj1 * j1; h12 += wj1 * j2; h13 += wj1 * j3; h14 += wj1 * j4; h15 += wj1 * j5
+                h22 += wj2 * j2; h23 += wj2 * j3; h24 += wj2 * j4; h25 += wj2 * j5
+                h33 += wj3 * j3; h34 += wj3 * j4; h35 += wj3 * j5
+                h44 += wj4 * j4; h45 += wj4 * j5
+                h55 += wj5 * j5
+                g0 += wj0 * r; g1 += wj1 * r; g2 += wj2 * r; g3 += wj3 * r; g4 += wj4 * r; g5 += wj5 * r
+                swrr += w * r * r; nin += 1.0; sw += w; srr += r * r
+        out = rows_out[row]
+        out[0] = h00
+        out[1] = h01
+        out[2] = h02
+        out[3] = h03
+        out[4] = h04
+        out[5] = h05
+        out[6] = h11
+        out[7] = h12
+        out[8] = h13
+        out[9] = h14
+        out[10] = h15
+        out[11] = h22
+        out[12] = h23
+        out[13] = h24
+        out[14] = h25
+        out[15] = h33
+        out[16] = h34
+        out[17] = h35
+        out[18] = h44
+        out[19] = h45
+        out[20] = h55
+        out[21] = g0
+        out[22] = g1
+        out[23] = g2
+        out[24] = g3
+        out[25] = g4
+        out[26] = g5
+        out[27] = swrr
+        out[28] = nin
+        out[29] = sw
+        out[30] = ntried
+        out[31] = srr
+        out[32] = nover
+
+
+@njit(parallel=True, **OPTS)
+def photometric_normal_equations(
+    srcV, srcI, refV, refI, refGx, refGy, fx, fy, cx, cy, T, max_depth_diff, huber, min_gradient, stride, rows_out
+):
+    """Per-row sums of the photometric normal equations for ``T`` (source -> reference 4x4).
+
+    Residual r = I_ref(pi(q)) - I_src(p), bilinear in the reference, with q = T p and pi the
+    projection; Jacobian for the left update xi = (translation, rotation): grad I_ref . d pi / d q
+    . [I | -[q]x]. Occluded or disoccluded pairs (reference depth at the nearest pixel more than
+    ``max_depth_diff`` from q_z) and pixels with a reference gradient below ``min_gradient`` are
+    skipped. Huber weight on r with threshold ``huber`` (intensity units, [0, 1]).
+    """
+    H, W = refI.shape
+    hs, ws = srcV.shape[0], srcV.shape[1]
+    r00, r01, r02, t0 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+    r10, r11, r12, t1 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+    r20, r21, r22, t2 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
+    nrows = rows_out.shape[0]
+    g2min = min_gradient * min_gradient
+    for row in prange(nrows):
+        h00 = h01 = h02 = h03 = h04 = h05 = h11 = h12 = h13 = h14 = h15 = 0.0
+        h22 = h23 = h24 = h25 = h33 = h34 = h35 = h44 = h45 = h55 = 0.0
+        g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+        swrr = nin = sw = ntried = srr = nover = 0.0
+        v = row * stride
+        if v < hs:
+            for u in range(0, ws, stride):
+                pz = srcV[v, u, 2]
+                if pz <= 0.0:
+                    continue
+                ntried += 1.0
+                px = srcV[v, u, 0]
+                py = srcV[v, u, 1]
+                qx = r00 * px + r01 * py + r02 * pz + t0
+                qy = r10 * px + r11 * py + r12 * pz + t1
+                qz = r20 * px + r21 * py + r22 * pz + t2
+                if qz <= 1e-6:
+                    continue
+                iz = 1.0 / qz
+                fu = fx * qx * iz + cx
+                fv = fy * qy * iz + cy
+                if fu < 0.0 or fv < 0.0 or fu >= W - 1 or fv >= H - 1:
+                    continue
+                iu = int(fu)
+                iv = int(fv)
+                au = fu - iu
+                av = fv - iv
+                nu = int(fu + 0.5)
+                nv = int(fv + 0.5)
+                zr = refV[nv, nu, 2]
+                if zr <= 0.0:
+                    continue
+                nover += 1.0
+                if abs(zr - qz) > max_depth_diff:
+                    continue
+                w00 = (1.0 - au) * (1.0 - av)
+                w01 = au * (1.0 - av)
+                w10 = (1.0 - au) * av
+                w11 = au * av
+                ir = w00 * refI[iv, iu] + w01 * refI[iv, iu + 1] + w10 * refI[iv + 1, iu] + w11 * refI[iv + 1, iu + 1]
+                gx = w00 * refGx[iv, iu] + w01 * refGx[iv, iu + 1] + w10 * refGx[iv + 1, iu] + w11 * refGx[iv + 1, iu + 1]
+                gy = w00 * refGy[iv, iu] + w01 * refGy[iv, iu + 1] + w10 * refGy[iv + 1, iu] + w11 * refGy[iv + 1, iu + 1]
+                if gx * gx + gy * gy < g2min:
+                    continue
+                r = ir - srcI[v, u]
+                # d r / d q = grad . d pi / d q
+                dx = gx * fx * iz
+                dy = gy * fy * iz
+                dz = -(dx * qx + dy * qy) * iz
+                j0 = dx
+                j1 = dy
+                j2 = dz
+                j3 = qy * dz - qz * dy
+                j4 = qz * dx - qx * dz
+                j5 = qx * dy - qy * dx
+                w = 1.0
+                ar = abs(r)
+                if ar > huber:
+                    w = huber / ar
+                wj0 = w * j0
+                wj1 = w * j1
+                wj2 = w * j2
+                wj3 = w * j3
+                wj4 = w * j4
+                wj5 = w * j5
+                h00 += wj0 * j0; h01 += wj0 * j1; h02 += wj0 * j2; h03 += wj0 * j3; h04 += wj0 * j4; h05 += wj0 * j5
+                h11 += wj1 * j1; h12 += wj1 * j2; h13 += wj1 * j3; h14 += wj1 * j4; h15 += wj1 * j5
+                h22 += wj2 * j2; h23 += wj2 * j3; h24 += wj2 * j4; h25 += wj2 * j5
+                h33 += wj3 * j3; h34 += wj3 * j4; h35 += wj3 * j5
+                h44 += wj4 * j4; h45 += wj4 * j5
+                h55 += wj5 * j5
+                g0 += wj0 * r; g1 += wj1 * r; g2 += wj2 * r; g3 += wj3 * r; g4 += wj4 * r; g5 += wj5 * r
+                swrr += w * r * r; nin += 1.0; sw += w; srr += r * r
+        out = rows_out[row]
+        out[0] = h00
+        out[1] = h01
+        out[2] = h02
+        out[3] = h03
+        out[4] = h04
+        out[5] = h05
+        out[6] = h11
+        out[7] = h12
+        out[8] = h13
+        out[9] = h14
+        out[10] = h15
+        out[11] = h22
+        out[12] = h23
+        out[13] = h24
+        out[14] = h25
+        out[15] = h33
+        out[16] = h34
+        out[17] = h35
+        out[18] = h44
+        out[19] = h45
+        out[20] = h55
+        out[21] = g0
+        out[22] = g1
+        out[23] = g2
+        out[24] = g3
+        out[25] = g4
+        out[26] = g5
+        out[27] = swrr
+        out[28] = nin
+        out[29] = sw
+        out[30] = ntried
+        out[31] = srr
+        out[32] = nover
+
+
+@njit(**OPTS)
+def unpack_normal_equations(rows):
+    """(H 6x6, g (6,), stats (6,)) from the per-row sums: stats = (sum w r^2, inliers, sum w,
+    source pixels tried, sum r^2, overlap count)."""
+    s = np.zeros(NSUM)
+    for i in range(rows.shape[0]):
+        for k in range(NSUM):
+            s[k] += rows[i, k]
+    Hm = np.empty((6, 6))
+    k = 0
+    for a in range(6):
+        for b in range(a, 6):
+            Hm[a, b] = s[k]
+            Hm[b, a] = s[k]
+            k += 1
+    g = s[21:27].copy()
+    stats = np.empty(6)
+    stats[5] = s[32]
+    stats[0] = s[27]
+    stats[1] = s[28]
+    stats[2] = s[29]
+    stats[3] = s[30]
+    stats[4] = s[31]
+    return Hm, g, stats

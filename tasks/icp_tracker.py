@@ -1,0 +1,404 @@
+"""Pose estimation by coarse-to-fine point-to-plane ICP on a depth pyramid, frame to keyframe.
+
+A CPU tracker for 640x480 RGB-D at >= 100 fps (the kernels are numba: ``tasks.icp_kernels``,
+``tasks.icp_frames``). Conventions: ``tasks.camera`` (camera-to-world 4x4 poses in metres, OpenCV
+axes, pixel centres at integer coordinates, z-depth in metres with 0 = invalid).
+
+Per frame:
+
+1. Pyramid (``tasks.icp_frames``): edge-preserving 2x2 depth averaging, 640x480 -> 320x240 ->
+   160x120 -> 80x60 by default; vertex and normal maps per level (normals from central
+   differences). The finest normals are made only for frames that become keyframes.
+2. Gauss-Newton on SE(3), coarse to fine, registering the frame (source) to the current keyframe
+   (reference): projective data association, point-to-plane residuals, Huber x (1/z)^2 weights,
+   normal-agreement gate, a 6x6 normal equation summed per image row by a numba kernel. Optional
+   terms: photometric (``photometric_weight``) and a Manhattan rotation prior
+   (``manhattan_weight``, ``tasks.icp_structure``); both are off by default because
+   ``benchmarks/tracking.py`` measured them to cost time without a consistent accuracy gain.
+   The initial guess is the constant-velocity prediction.
+3. Checks: a frame is lost when it has too little depth, too small an inlier share, too large a
+   residual, a degenerate Hessian (a flat wall leaves the translation along it free) or a result
+   too far from the prediction. A failed registration to the keyframe is retried against the
+   previous frame (the nearest view); if that fails too, the frame keeps the predicted pose,
+   is flagged lost (never silently wrong) and tracking re-anchors on it.
+4. Keyframe switch after ``keyframe_translation_m`` / ``keyframe_rotation_deg`` of motion from the
+   keyframe or when less than ``keyframe_min_overlap`` of the frame lands on it: drift
+   accumulates only at keyframe changes, not every frame.
+
+Threads: ``num_threads`` = 1 by default. The kernels scale to 2 cores on an idle machine
+(~1.8x), but on a shared machine a fork-join kernel waits for its slowest thread and ran 5-20x
+slower than single-threaded; one thread also leaves the other core to mapping (the paper runs
+tracking and mapping side by side). numba's workqueue threading layer does not allow parallel
+kernels to be launched from two Python threads at once.
+
+The tracker is given colour and depth only, never ground truth. The first valid frame defines the
+world frame (identity pose).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterable, Optional
+
+import numpy as np
+
+from tasks import icp_kernels as K
+from tasks.camera import PinholeCamera
+from tasks.icp_frames import FramePyramid, build_pyramid
+from tasks.icp_structure import axis_clusters, manhattan_frame, manhattan_normal_equations
+from tasks.tracking import TrackingResult
+
+VERSION = "1"
+
+
+@dataclass(frozen=True)
+class ICPParams:
+    """Settings of ``track_icp``; sequences are per pyramid level, coarse to fine."""
+
+    pyramid_levels: int = 3  # ICP levels (finest first built, each half the size of the one above)
+    finest_downsample: int = 1  # 2x2 halvings from the input to the finest level (640 -> 320 wide)
+    iterations: tuple[int, ...] = (10, 6, 4)  # Gauss-Newton steps per level, coarse to fine (upper bound)
+    max_dist_m: tuple[float, ...] = (0.10, 0.05, 0.025)  # point-to-plane gate per level, metres
+    source_stride: tuple[int, ...] = (1, 1, 1)  # use every n-th source row and column per level
+    min_normal_cos: float = 0.8  # pairs whose normals differ by more than acos(0.8) = 37 deg are rejected
+    huber_m: float = 0.01  # Huber threshold of the point-to-plane residual, metres
+    depth_weight_power: float = 2.0  # weight (1/z)^p: depth noise grows with distance
+    depth_min_m: float = 0.1  # nearer depth is ignored
+    depth_max_m: float = 5.0  # farther depth is ignored
+    edge_rel_diff: float = 0.05  # a depth step above this fraction of z is an edge (no normal, no averaging)
+    photometric_weight: float = 0.0  # weight of the intensity term, ~(sigma_depth / sigma_intensity)^2 (0 = depth only)
+    photometric_huber: float = 0.1  # Huber threshold of intensity residuals (intensity in [0, 1])
+    photometric_min_gradient: float = 0.01  # skip pixels whose reference gradient is below (per pixel)
+    photometric_max_depth_diff_m: float = 0.05  # occlusion gate of the intensity term
+    convergence_eps: float = 5e-5  # stop a level when the update is below (metres and radians)
+    keyframe_translation_m: float = 0.20  # new keyframe after this much motion from the keyframe ...
+    keyframe_rotation_deg: float = 20.0  # ... or this much rotation ...
+    keyframe_min_overlap: float = 0.5  # ... or when fewer source pixels than this share land on the keyframe
+    min_valid_depth_share: float = 0.05  # lost when fewer pixels than this have depth
+    min_inlier_share: float = 0.3  # lost when fewer valid source pixels than this share match
+    max_rms_m: float = 0.02  # lost when the finest level's point-to-plane RMS exceeds this
+    min_conditioning: float = 1e-5  # lost when min/max eigenvalue of the (depth-scaled) Hessian is below
+    max_jump_m: float = 0.25  # lost when the estimate is this far from the constant-velocity prediction ...
+    max_jump_deg: float = 20.0  # ... or rotated this much from it
+    manhattan_weight: float = 0.0  # Manhattan rotation prior, relative to ICP's rotation information (0 = off)
+    manhattan_angle_deg: float = 10.0  # normals within this angle of a Manhattan axis belong to it
+    num_threads: int = 1  # numba threads per kernel (0: all cores); see the module docstring
+
+    def __post_init__(self) -> None:
+        n = self.pyramid_levels
+        if n < 1 or self.finest_downsample < 0:
+            raise ValueError("pyramid_levels must be >= 1 and finest_downsample >= 0")
+        for name in ("iterations", "max_dist_m", "source_stride"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"ICPParams.{name} needs one value per pyramid level ({n}), got {getattr(self, name)}")
+        if any(s < 1 for s in self.source_stride):
+            raise ValueError("source_stride values must be >= 1")
+
+
+def _se3_exp(xi: np.ndarray) -> np.ndarray:
+    """4x4 exp of a twist (translation, rotation) in the left-update convention of the kernels."""
+    v, w = xi[:3], xi[3:]
+    th = math.sqrt(float(w @ w))
+    Wx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-10:
+        A, B, C = 1.0, 0.5, 1.0 / 6.0
+    else:
+        A = math.sin(th) / th
+        B = (1.0 - math.cos(th)) / th**2
+        C = (th - math.sin(th)) / th**3
+    W2 = Wx @ Wx
+    T = np.eye(4)
+    T[:3, :3] = np.eye(3) + A * Wx + B * W2
+    T[:3, 3] = (np.eye(3) + B * Wx + C * W2) @ v
+    return T
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def _rotation_deg(T: np.ndarray) -> float:
+    c = (np.trace(T[:3, :3]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _orthonormalize(T: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ Vt
+    return out
+
+
+@dataclass
+class _Registration:
+    T: np.ndarray  # source -> reference
+    inlier_share: float  # source pixels with depth that pass the residual and normal gates
+    overlap: float  # source pixels with depth that land on a keyframe pixel with a normal
+    rms_m: float
+    conditioning: float
+    ok: bool
+    why: str = ""
+
+
+class ICPTracker:
+    """Stateful tracker: feed frames with ``track(color, depth)``; see ``track_icp``."""
+
+    def __init__(self, camera: PinholeCamera, params: ICPParams = ICPParams()):
+        import numba
+
+        self.camera = camera
+        self.params = params
+        n = params.num_threads if params.num_threads > 0 else numba.config.NUMBA_NUM_THREADS
+        self._threads = min(n, numba.config.NUMBA_NUM_THREADS)
+        self.ref: Optional[FramePyramid] = None
+        self.ref_pose: Optional[np.ndarray] = None
+        self.prev_pose: Optional[np.ndarray] = None
+        self.velocity = np.eye(4)  # last frame-to-frame motion, in the previous camera's frame
+        self.gap = 1  # frames since the last tracked one (constant velocity per frame index)
+        self.num_keyframes = 0
+        self.prev: Optional[FramePyramid] = None  # the last frame with depth, and whether it was lost
+        self.prev_lost = False
+        self.keyframe_reasons: dict[str, int] = {}  # why keyframes changed (diagnostics)
+        self.last_registration: Optional[_Registration] = None  # for diagnostics
+        self.manhattan: Optional[np.ndarray] = None  # world Manhattan axes (columns), once found
+        self._rows: dict = {}
+
+    def prepare(self, color: Optional[np.ndarray], depth: np.ndarray) -> FramePyramid:
+        """The pyramid (vertex, normal and, for the photometric term, intensity maps) of a frame."""
+        p = self.params
+        return build_pyramid(
+            color, depth, self.camera, p.pyramid_levels, p.finest_downsample, p.depth_min_m, p.depth_max_m,
+            p.edge_rel_diff, p.photometric_weight > 0,
+        )
+
+    # ------------------------------------------------------------------ registration
+    def _rows_buffer(self, key, n):
+        buf = self._rows.get(key)
+        if buf is None or buf.shape[0] != n:
+            buf = self._rows[key] = np.empty((n, K.NSUM))
+        return buf
+
+    def register(
+        self, src: FramePyramid, ref: FramePyramid, T_init: np.ndarray, R_wr: Optional[np.ndarray] = None
+    ) -> _Registration:
+        """Source -> reference transform by coarse-to-fine Gauss-Newton from ``T_init``; with the
+        reference's rotation ``R_wr`` and a Manhattan frame known, the finest level adds the
+        Manhattan rotation prior."""
+        p = self.params
+        clusters = None
+        T = T_init.copy()
+        n = p.pyramid_levels
+        ref.with_finest_normals()
+        stats = None
+        Hm = None
+        for li in range(n - 1, -1, -1):  # coarse (index n-1) to fine (0)
+            k = n - 1 - li  # index into the coarse-to-fine parameter tuples
+            s, r = src.levels[li], ref.levels[li]
+            # The source's finest normals (only for the normal-agreement gate) come from the next
+            # level: a quarter of the cost, and most frames never need their own.
+            if li > 0:
+                sN, shift = s.N, 0
+            elif n > 1:
+                sN, shift = src.levels[1].N, 1
+            else:
+                sN, shift = src.with_finest_normals().levels[0].N, 0
+            stride = int(p.source_stride[k])
+            rows = self._rows_buffer(("g", li, stride), (s.V.shape[0] + stride - 1) // stride)
+            rows_p = self._rows_buffer(("p", li, stride), rows.shape[0]) if p.photometric_weight > 0 else None
+            for it in range(p.iterations[k]):
+                K.icp_normal_equations(
+                    s.V, sN, shift, r.V, r.N, r.fx, r.fy, r.cx, r.cy, T, float(p.max_dist_m[k]),
+                    float(p.min_normal_cos), float(p.huber_m), float(p.depth_weight_power), stride, rows,
+                )
+                Hm, g, stats = K.unpack_normal_equations(rows)
+                if stats[1] < 12:
+                    why = f"only {int(stats[1])} ICP pairs at level {li}"
+                    return _Registration(T, 0.0, 0.0, float("inf"), 0.0, False, why)
+                if li == 0 and R_wr is not None and self.manhattan is not None and p.manhattan_weight > 0:
+                    if clusters is None:
+                        R_wc = R_wr @ T[:3, :3]
+                        clusters = axis_clusters(src.levels[-1].N, R_wc, self.manhattan, p.manhattan_angle_deg)
+                    if clusters:
+                        Hs, gs = manhattan_normal_equations(clusters, T, R_wr)
+                        lam = p.manhattan_weight * np.trace(Hm[3:, 3:]) / 3.0
+                        Hm = Hm + lam * Hs
+                        g = g + lam * gs
+                if rows_p is not None:
+                    K.photometric_normal_equations(
+                        s.V, s.I, r.V, r.I, r.Gx, r.Gy, r.fx, r.fy, r.cx, r.cy, T,
+                        float(p.photometric_max_depth_diff_m), float(p.photometric_huber),
+                        float(p.photometric_min_gradient), stride, rows_p,
+                    )
+                    Hp, gp, sp = K.unpack_normal_equations(rows_p)
+                    # One sum of squares: geometric residuals in metres (times (1/z)^p), photometric
+                    # ones in intensity units, so the weight is about (sigma_depth / sigma_intensity)^2.
+                    Hm = Hm + p.photometric_weight * Hp
+                    g = g + p.photometric_weight * gp
+                A = Hm + np.eye(6) * (1e-9 * np.trace(Hm) + 1e-12)
+                try:
+                    xi = np.linalg.solve(A, -g)
+                except np.linalg.LinAlgError:
+                    return _Registration(T, 0.0, 0.0, float("inf"), 0.0, False, "singular normal equations")
+                T = _se3_exp(xi) @ T
+                if np.max(np.abs(xi)) < p.convergence_eps:
+                    break
+        T = _orthonormalize(T)
+        inlier_share = float(stats[1] / max(stats[3], 1.0))
+        overlap = float(stats[5] / max(stats[3], 1.0))
+        rms = float(math.sqrt(stats[4] / max(stats[1], 1.0)))
+        # Conditioning of the finest Hessian with rotations scaled by the mean depth (so both
+        # blocks are in metres): a flat wall leaves three directions nearly free.
+        zm = float(np.mean(src.levels[0].V[..., 2][src.levels[0].V[..., 2] > 0])) if stats[3] > 0 else 1.0
+        D = np.array([1.0, 1.0, 1.0, 1.0 / zm, 1.0 / zm, 1.0 / zm])
+        ev = np.linalg.eigvalsh(Hm * np.outer(D, D))
+        cond = float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
+        return _Registration(T, inlier_share, overlap, rms, cond, bool(np.all(np.isfinite(T))))
+
+    # ------------------------------------------------------------------ tracking
+    def _check(self, reg: _Registration, base_pose: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, str]:
+        """(pose, why it is lost or "") of a registration to a frame at ``base_pose``."""
+        p = self.params
+        pose = base_pose @ reg.T
+        d = _inv(predicted) @ pose
+        if not reg.ok:
+            return pose, reg.why
+        if reg.inlier_share < p.min_inlier_share:
+            return pose, f"inlier share {reg.inlier_share:.2f} < {p.min_inlier_share}"
+        if reg.rms_m > p.max_rms_m:
+            return pose, f"ICP rms {reg.rms_m * 1e3:.1f} mm > {p.max_rms_m * 1e3:.1f} mm"
+        if reg.conditioning < p.min_conditioning:
+            return pose, f"degenerate geometry (conditioning {reg.conditioning:.1e} < {p.min_conditioning:.0e})"
+        if np.linalg.norm(d[:3, 3]) > p.max_jump_m or _rotation_deg(d) > p.max_jump_deg:
+            return pose, f"jump of {np.linalg.norm(d[:3, 3]):.2f} m / {_rotation_deg(d):.1f} deg from the prediction"
+        return pose, ""
+
+    def _find_manhattan(self, frame: FramePyramid, pose: np.ndarray) -> None:
+        if self.params.manhattan_weight > 0 and self.manhattan is None:
+            n = frame.levels[-1].N.reshape(-1, 3) @ pose[:3, :3].T.astype(np.float32)
+            self.manhattan = manhattan_frame(n, self.params.manhattan_angle_deg)
+
+    def _new_keyframe(self, frame: FramePyramid, pose: np.ndarray, why: str) -> None:
+        self.ref, self.ref_pose = frame, pose
+        self._find_manhattan(frame, pose)
+        self.num_keyframes += 1
+        self.keyframe_reasons[why] = self.keyframe_reasons.get(why, 0) + 1
+
+    def track(self, color: Optional[np.ndarray], depth: np.ndarray) -> tuple[np.ndarray, bool, float, str]:
+        """(pose camera-to-world, lost, inlier share, note) of the next frame."""
+        import numba
+
+        # numba's thread count is per calling thread: set it for our kernels only.
+        before = numba.get_num_threads()
+        numba.set_num_threads(self._threads)
+        try:
+            return self._track(color, depth)
+        finally:
+            numba.set_num_threads(before)
+
+    def _track(self, color: Optional[np.ndarray], depth: np.ndarray) -> tuple[np.ndarray, bool, float, str]:
+        p = self.params
+        frame = self.prepare(color, depth)
+        if self.ref is None:
+            if frame.valid_share < p.min_valid_depth_share:
+                raise _NoStart()
+            self.ref, self.ref_pose, self.prev_pose, self.prev = frame, np.eye(4), np.eye(4), frame
+            self.gap, self.num_keyframes, self.prev_lost = 1, 1, False
+            self._find_manhattan(frame, np.eye(4))
+            return np.eye(4), False, 1.0, ""
+        predicted = self.prev_pose @ np.linalg.matrix_power(self.velocity, self.gap)
+        if frame.valid_share < p.min_valid_depth_share:
+            # Nothing to register; the keyframe stays (this frame could not anchor anything).
+            self.prev_pose, self.gap, self.prev, self.prev_lost = predicted, 1, None, True
+            return predicted, True, 0.0, f"only {frame.valid_share:.1%} of pixels have depth"
+        reg = self.last_registration = self.register(
+            frame, self.ref, _inv(self.ref_pose) @ predicted, self.ref_pose[:3, :3]
+        )
+        pose, why = self._check(reg, self.ref_pose, predicted)
+        kf_why = ""
+        if why and self.prev is not None and self.prev is not self.ref and not self.prev_lost:
+            # The keyframe may be too far by now: the previous frame is the nearest view.
+            reg2 = self.register(frame, self.prev, _inv(self.prev_pose) @ predicted, self.prev_pose[:3, :3])
+            pose2, why2 = self._check(reg2, self.prev_pose, predicted)
+            if not why2:
+                reg, pose, why, kf_why = reg2, pose2, "", "fallback"
+                self.last_registration = reg2
+        if why:
+            # Lost: keep the prediction (flagged, never silently wrong) and re-anchor on this
+            # frame, so tracking goes on from here; the velocity of the last good frame is kept.
+            self._new_keyframe(frame, predicted, "lost")
+            self.prev_pose, self.gap, self.prev, self.prev_lost = predicted, 1, frame, True
+            return predicted, True, reg.inlier_share, why
+        if self.gap == 1:  # after skipped frames the last velocity is kept
+            self.velocity = _inv(self.prev_pose) @ pose
+        rel = _inv(self.ref_pose) @ pose
+        kf_why = kf_why or (
+            "translation" if np.linalg.norm(rel[:3, 3]) > p.keyframe_translation_m
+            else "rotation" if _rotation_deg(rel) > p.keyframe_rotation_deg
+            else "overlap" if reg.overlap < p.keyframe_min_overlap
+            else ""
+        )
+        if kf_why:
+            self._new_keyframe(frame, pose, kf_why)
+        self.prev_pose, self.gap, self.prev, self.prev_lost = pose, 1, frame, False
+        return pose, False, reg.inlier_share, ""
+
+    def skip(self) -> None:
+        """An invalid frame: the constant-velocity prediction spans one more frame."""
+        if self.prev_pose is not None:
+            self.gap += 1
+
+
+class _NoStart(Exception):
+    pass
+
+
+def track_icp(
+    frames: Iterable[tuple[bool, np.ndarray, np.ndarray]],
+    num_frames: int,
+    camera: PinholeCamera,
+    params: ICPParams = ICPParams(),
+    progress: Optional[Callable[[int], None]] = None,
+) -> TrackingResult:
+    """Track ``frames`` = iterable of (valid, color uint8 HxWx3, depth float32 metres) by ICP.
+
+    Returns a ``tasks.tracking.TrackingResult``: poses (N, 4, 4) camera-to-world with the first
+    usable frame at identity, NaN for invalid frames (and frames before the first usable one);
+    ``lost`` flags frames whose pose is the constant-velocity prediction because registration
+    failed (``notes`` say why); ``seconds`` is the tracking time per frame (decoding excluded);
+    ``fitness`` is the inlier share of the finest ICP level.
+    """
+    tracker = ICPTracker(camera, params)
+    poses = np.full((num_frames, 4, 4), np.nan)
+    lost = np.zeros(num_frames, bool)
+    seconds = np.zeros(num_frames)
+    fitness = np.zeros(num_frames)
+    notes: list[str] = []
+    started = False
+    for i, (valid, color, depth) in enumerate(frames):
+        if i >= num_frames:
+            raise ValueError(f"icp tracker: more frames than num_frames={num_frames}")
+        t0 = time.perf_counter()
+        if valid:
+            try:
+                pose, lost[i], fitness[i], why = tracker.track(color, depth)
+                poses[i] = pose
+                started = True
+                if why:
+                    notes.append(f"frame {i} lost: {why}")
+            except _NoStart:
+                notes.append(f"frame {i}: too little depth to start tracking on")
+        else:
+            tracker.skip()
+        seconds[i] = time.perf_counter() - t0
+        if progress:
+            progress(1)
+    if not started:
+        raise ValueError("icp tracker: the sequence has no valid frame with depth to start from")
+    why = ", ".join(f"{k} {v}" for k, v in sorted(tracker.keyframe_reasons.items()))
+    notes.append(f"{tracker.num_keyframes} keyframes ({why or 'first only'}), {int(lost.sum())} frames lost")
+    return TrackingResult(poses, lost, seconds, fitness, notes)

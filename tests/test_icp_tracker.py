@@ -1,0 +1,246 @@
+"""The ICP tracker (tasks.icp_tracker) on exact renders of the box room of tests/scenes.py.
+
+Images are 320x240 (the tracker's default pyramid: 160x120, 80x60, 40x30), so the module runs in
+a few seconds once numba's cache is warm (a cold compile adds ~10-20 s).
+"""
+
+import inspect
+import math
+
+import numpy as np
+import pytest
+
+from tasks import icp_kernels as K
+from tasks.camera import PinholeCamera
+from tasks.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
+from tests.scenes import box_room_scene, look_at, render_depth
+
+CAM = PinholeCamera(640, 480, 525.0, 525.0, 319.5, 239.5).scaled(320, 240)
+N = 24
+
+
+def relative_errors(est, gt):
+    """Per-frame translation (m) and rotation (deg) errors of est against gt, both relative to
+    their first frame (the tracker's world frame is its first camera)."""
+    g0 = np.linalg.inv(gt[0])
+    out = []
+    for E, G in zip(est, gt):
+        D = np.linalg.inv(g0 @ G) @ E
+        c = np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)
+        out.append((np.linalg.norm(D[:3, 3]), math.degrees(math.acos(c))))
+    return np.array(out)
+
+
+def trajectory(n=N):
+    """A hand-held-like path inside the room: ~1 cm and ~0.7 deg per frame, looking at the sphere."""
+    poses = []
+    for k in range(n):
+        a = k / n
+        eye = np.array([-0.9 + 0.25 * a, 0.1 * np.sin(3 * a), -0.4 + 0.15 * a])
+        target = np.array([0.5 + 0.3 * np.sin(2 * a), 0.3, 0.2 + 0.2 * a])
+        poses.append(look_at(eye, target))
+    return np.stack(poses)
+
+
+def texture(points):
+    """Grey value in [0, 255] of world points: smooth sinusoids along all three axes."""
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    s = np.sin(2 * np.pi * x / 0.23) + np.sin(2 * np.pi * y / 0.17) + np.sin(2 * np.pi * z / 0.19)
+    return 128 + 35 * s
+
+
+def render_rgbd(scene, pose):
+    depth = render_depth(scene, CAM, pose)
+    v, u = np.mgrid[0 : CAM.height, 0 : CAM.width]
+    pts = np.stack([(u - CAM.cx) / CAM.fx * depth, (v - CAM.cy) / CAM.fy * depth, depth], -1)
+    world = pts @ pose[:3, :3].T + pose[:3, 3]
+    grey = np.where(depth > 0, texture(world), 0).clip(0, 255).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=2), depth
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return box_room_scene()
+
+
+@pytest.fixture(scope="module")
+def sequence(scene):
+    gt = trajectory()
+    frames = [render_rgbd(scene, T) for T in gt]
+    return gt, frames
+
+
+def run(frames, params=ICPParams(), valid=None):
+    valid = [True] * len(frames) if valid is None else valid
+    gen = ((ok, c, d) for ok, (c, d) in zip(valid, frames))  # plain tuples: no ground truth in reach
+    return track_icp(gen, len(frames), CAM, params)
+
+
+def test_recovers_known_trajectory(sequence):
+    gt, frames = sequence
+    res = run(frames)
+    assert not res.lost.any(), res.notes
+    np.testing.assert_allclose(res.poses[0], np.eye(4), atol=1e-12)  # the first camera is the world
+    err = relative_errors(res.poses, gt)
+    assert err[:, 0].max() < 0.005, err[:, 0].max()
+    assert err[:, 1].max() < 0.5, err[:, 1].max()
+    assert np.all(res.fitness[1:] > 0.5)
+    assert np.all(res.seconds > 0)
+
+
+def test_tracker_is_given_colour_and_depth_only():
+    # The interface has no way to receive poses: frames are (valid, colour, depth) and the
+    # stateful tracker's step takes colour and depth.
+    assert list(inspect.signature(ICPTracker.track).parameters) == ["self", "color", "depth"]
+    assert list(inspect.signature(track_icp).parameters) == ["frames", "num_frames", "camera", "params", "progress"]
+
+
+def test_invalid_frames_get_nan_poses(sequence):
+    gt, frames = sequence
+    valid = [True] * N
+    valid[6] = valid[7] = False
+    res = run(frames, valid=valid)
+    assert np.all(np.isnan(res.poses[[6, 7]]))
+    assert not res.lost.any(), res.notes
+    ok = np.array(valid)
+    err = relative_errors(res.poses[ok], gt[ok])
+    assert err[:, 0].max() < 0.005 and err[:, 1].max() < 0.5
+
+
+def test_blank_frame_is_flagged_lost_and_tracking_recovers(sequence):
+    gt, frames = sequence
+    frames = list(frames)
+    frames[9] = (frames[9][0], np.zeros_like(frames[9][1]))
+    res = run(frames)
+    assert res.lost[9] and np.all(np.isfinite(res.poses[9]))
+    assert any("frame 9 lost" in n for n in res.notes)
+    assert not np.delete(res.lost, 9).any(), res.notes
+    err = relative_errors(np.delete(res.poses, 9, 0), np.delete(gt, 9, 0))
+    assert err[:, 0].max() < 0.005 and err[:, 1].max() < 0.5
+
+
+def test_big_jump_is_flagged_lost_not_silently_wrong(scene, sequence):
+    gt, frames = sequence
+    frames = list(frames)
+    far = look_at([1.2, -0.6, 0.6], [-1.5, 0.5, -0.5])  # another corner, looking the other way
+    frames[10] = render_rgbd(scene, far)
+    res = run(frames)
+    assert res.lost[10], res.notes
+    # Every frame not flagged lost is right, in the world frame of the first camera.
+    gt_jump = gt.copy()
+    gt_jump[10] = far
+    err = relative_errors(res.poses, gt_jump)
+    good = ~res.lost
+    assert err[good, 0].max() < 0.005 and err[good, 1].max() < 0.5, (err[good], res.notes)
+    assert good[12:].all(), res.notes  # tracking resumes
+
+
+def wall_sequence(scene, n=6):
+    """Camera 0.5 m in front of the x = 2 wall, sliding along it: only the wall is in view."""
+    return [look_at([1.5, -0.2 + 0.01 * k, 0.1], [2.0, -0.2 + 0.01 * k, 0.1]) for k in range(n)]
+
+
+def test_flat_wall_is_flagged_degenerate(scene):
+    poses = wall_sequence(scene)
+    frames = [render_rgbd(scene, T) for T in poses]
+    res = run(frames)
+    assert res.lost[1:].all(), res.notes
+    assert all("degenerate" in n for n in res.notes[:-1])
+
+
+def test_photometric_term_tracks_along_a_textured_wall(scene):
+    poses = np.stack(wall_sequence(scene))
+    frames = [render_rgbd(scene, T) for T in poses]
+    res = run(frames, ICPParams(photometric_weight=3e-3))
+    assert not res.lost.any(), res.notes
+    err = relative_errors(res.poses, poses)
+    assert err[:, 0].max() < 0.005 and err[:, 1].max() < 0.5, err
+
+
+@pytest.mark.parametrize("photometric", [False, True])
+def test_normal_equations_are_the_gradient(sequence, photometric):
+    """g of the kernels equals the finite-difference gradient of 1/2 sum w r^2 under the left
+    update T <- exp(xi) T (Huber off, so the weights do not depend on xi)."""
+    _, frames = sequence
+    tr = ICPTracker(CAM, ICPParams(photometric_weight=1.0))
+    src, ref = tr.prepare(*frames[3]), tr.prepare(*frames[0]).with_finest_normals()
+    s, r = src.levels[0], ref.levels[0]
+    rows = np.empty((s.V.shape[0], K.NSUM))
+    T0 = np.linalg.inv(trajectory()[0]) @ trajectory()[3]
+    T0 = _se3_exp(np.array([0.003, -0.002, 0.001, 0.002, 0.001, -0.003])) @ T0
+
+    def normal_equations(T):
+        if photometric:
+            K.photometric_normal_equations(
+                s.V, s.I, r.V, r.I, r.Gx, r.Gy, r.fx, r.fy, r.cx, r.cy, T, 0.05, 1e9, 0.0, 1, rows
+            )
+        else:
+            K.icp_normal_equations(
+                s.V, src.levels[1].N, 1, r.V, r.N, r.fx, r.fy, r.cx, r.cy, T, 0.05, 0.8, 1e9, 2.0, 1, rows
+            )
+        return K.unpack_normal_equations(rows)
+
+    H, g, stats = normal_equations(T0)
+    assert stats[1] > 1000
+    eps = 1e-6
+    fd = np.empty(6)
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = eps
+        ep = normal_equations(_se3_exp(e) @ T0)[2][0]
+        em = normal_equations(_se3_exp(-e) @ T0)[2][0]
+        fd[k] = (ep - em) / (4 * eps)  # d(1/2 sum w r^2)
+    cos = fd @ g / np.linalg.norm(fd) / np.linalg.norm(g)
+    assert cos > 0.99, (fd, g)
+    # The photometric Jacobian uses central-difference image gradients, which underestimate the
+    # derivative of the bilinear image by ~10% at the texture's 10-20 pixel periods here.
+    rtol = 0.25 if photometric else 0.02
+    np.testing.assert_allclose(fd, g, rtol=rtol, atol=0.02 * np.abs(g).max())
+    assert np.all(np.linalg.eigvalsh(H) > 0)
+
+
+def test_vertex_and_normal_maps_of_a_wall(scene):
+    tr = ICPTracker(CAM)
+    pose = wall_sequence(scene)[0]
+    frame = tr.prepare(None, render_depth(scene, CAM, pose))
+    assert frame.levels[0].N is None  # made on demand
+    lvl = frame.with_finest_normals().levels[0]  # 160x120
+    z = lvl.V[..., 2]
+    assert (z > 0).all()
+    np.testing.assert_allclose(z, 0.5, atol=1e-4)  # the wall is 0.5 m away, facing the camera
+    inner = lvl.N[1:-1, 1:-1].reshape(-1, 3)
+    np.testing.assert_allclose(inner, np.tile([0, 0, -1], (len(inner), 1)), atol=1e-3)
+    # pixel centres at integer coordinates: the centre of the half-size image is still the axis
+    v, u = np.mgrid[0 : z.shape[0], 0 : z.shape[1]]
+    np.testing.assert_allclose(lvl.V[..., 0], (u - lvl.cx) / lvl.fx * z, atol=1e-6)
+    assert lvl.cx == pytest.approx((CAM.cx + 0.5) / 2 - 0.5)
+
+
+def test_params_are_checked():
+    with pytest.raises(ValueError, match="iterations"):
+        ICPParams(iterations=(5, 5))
+    with pytest.raises(ValueError, match="source_stride"):
+        ICPParams(source_stride=(1, 0, 1))
+    with pytest.raises(ValueError, match="no valid frame"):
+        run([(np.zeros((240, 320, 3), np.uint8), np.zeros((240, 320), np.float32))] * 2)
+    with pytest.raises(ValueError, match="camera is"):
+        track_icp([(True, None, np.zeros((10, 10), np.float32))], 1, CAM)
+
+
+def test_manhattan_frame_of_the_box_room(scene, sequence):
+    from tasks.icp_structure import axis_clusters, manhattan_frame
+
+    gt, frames = sequence
+    tr = ICPTracker(CAM)
+    N0 = tr.prepare(*frames[0]).levels[-1].N.reshape(-1, 3)
+    M = manhattan_frame(N0 @ gt[0][:3, :3].T)  # normals in the world: the room is axis-aligned
+    assert M is not None
+    np.testing.assert_allclose(np.abs(M.T @ M), np.eye(3), atol=1e-9)
+    assert np.sort(np.abs(M).max(axis=0)).min() > np.cos(np.radians(2))  # each axis near a world axis
+    clusters = axis_clusters(tr.prepare(*frames[5]).levels[-1].N, gt[5][:3, :3], M)
+    assert len(clusters) >= 2
+    for c in clusters:  # the cluster directions, rotated by the true pose, lie on their axes
+        assert gt[5][:3, :3] @ c.direction_cam @ c.axis_world > np.cos(np.radians(2))
+    res = run(frames, ICPParams(manhattan_weight=0.01))
+    err = relative_errors(res.poses, gt)
+    assert not res.lost.any() and err[:, 0].max() < 0.005 and err[:, 1].max() < 0.5
