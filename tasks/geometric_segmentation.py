@@ -26,28 +26,19 @@ Segment ids are int32, 1..N in image scan order; 0 = no segment (invalid depth, 
 small components). Edge bands are therefore 0 in R_d: that is what removes the RGB masks'
 boundary noise in R* (the paper keeps "only union regions of those two maps").
 
-Numba kernels (``cache=True``); unless ``NUMBA_CACHE_DIR`` is set, their cache lives in
-``<repo>/.numba_cache`` (git-ignored) so tests and CI reuse it.
+Numba kernels (``cache=True``; where the cache lives: ``tasks/__init__.py``).
 """
 
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
-from pathlib import Path
-
-if "NUMBA_CACHE_DIR" not in os.environ:  # before numba is imported: it reads the variable once
-    os.environ["NUMBA_CACHE_DIR"] = str(Path(__file__).resolve().parents[1] / ".numba_cache")
 
 import cv2
 import numba
 import numpy as np
 
 from tasks.camera import PinholeCamera
-
-if not numba.config.CACHE_DIR:  # numba was imported before us, without a cache dir
-    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
 
 VERSION = "1"
 

@@ -16,36 +16,14 @@ pixels that land on a valid reference pixel (the overlap, before the residual ga
 kept in scalars, not an array: the accumulation then stays in registers.
 
 Compilation: the first call of each kernel compiles it (all of them: ~8-20 s on 2 cores); after
-that they load from the on-disk cache (``cache=True``, ~0.1 s each). Unless ``NUMBA_CACHE_DIR`` is
-set, the cache goes to ``.numba_cache/`` at the project root (git-ignored), so tests, CI and the
-flows share it; CI can keep that folder between runs. Importing this module sets that default,
-so it must be imported before numba is (``tasks.icp_frames`` imports it first for that reason).
+that they load from the on-disk cache (``cache=True``, ~0.1 s each; where it lives:
+``tasks/__init__.py``).
 """
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
-
-def _default_cache_dir() -> None:
-    # Must run before numba is imported (numba reads NUMBA_CACHE_DIR once, at import); when it was
-    # imported already, numba.config.CACHE_DIR is set below instead.
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return
-    root = Path(__file__).resolve().parents[1]
-    if (root / "pyproject.toml").is_file() and os.access(root, os.W_OK):
-        os.environ["NUMBA_CACHE_DIR"] = str(root / ".numba_cache")
-
-
-_default_cache_dir()
-
-import numba  # noqa: E402
-import numpy as np  # noqa: E402
-from numba import njit, prange  # noqa: E402
-
-if not numba.config.CACHE_DIR and os.environ.get("NUMBA_CACHE_DIR"):
-    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+import numpy as np
+from numba import njit, prange
 
 NSUM = 33
 OPTS = dict(cache=True, fastmath=True, nogil=True)  # every kernel of the tracker
