@@ -2,7 +2,7 @@
 # Every value can be overridden on the command line, e.g. `semrecon run tsdf.voxel_size=0.04`.
 defaults:
   - dataset: synthetic
-  - tracker: rgbd_odometry
+  - tracker: icp
   - keyframes: motion
   - tsdf: default
   - segmenter: simulated

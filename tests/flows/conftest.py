@@ -4,12 +4,12 @@ import pytest
 
 from flows.config import compose
 
-# A scene small enough for CI: 16 frames at 160x120; the tracker runs at full (160x120) scale.
+# A scene small enough for CI: 16 frames at 160x120; the tracker runs at full (160x120) size.
 SMALL = [
     "dataset.num_frames=16",
     "dataset.width=160",
     "dataset.height=120",
-    "tracker.odometry.scale=1.0",
+    "tracker.icp.finest_downsample=0",  # track the 160x120 frames at full size
     "runner.progress=false",
     "scoring.gt_density_per_m2=400",
     "scoring.visibility_frame_stride=4",

@@ -90,8 +90,8 @@ def test_without_2d_labels_or_with_segmenter_none_the_semantic_steps_do_not_run(
     assert "masks" not in m["steps"] and m["semantic_steps"].startswith("not run")
 
 
-def test_the_icp_tracker_runs_in_the_flow_and_is_keyed_by_its_own_version(small_cfg, tmp_path):
-    m = reconstruct(small_cfg("tracker=icp"), str(tmp_path / "run")).metrics
-    assert m["tracked_frames"] == 16 and m["ate_rmse_m"] < 0.02
-    odo = reconstruct(small_cfg(), str(tmp_path / "odo")).metrics
+def test_the_open3d_odometry_tracker_runs_in_the_flow_under_its_own_key(small_cfg, tmp_path):
+    m = reconstruct(small_cfg(), str(tmp_path / "run")).metrics
+    odo = reconstruct(small_cfg("tracker=rgbd_odometry", "tracker.odometry.scale=1.0"), str(tmp_path / "odo")).metrics
+    assert odo["tracked_frames"] == 16 and odo["ate_rmse_m"] < 0.02
     assert m["steps"]["poses"]["key"] != odo["steps"]["poses"]["key"]

@@ -54,7 +54,7 @@ def test_sigkill_in_the_middle_of_the_tsdf_step_then_rerun(tmp_path, small_cfg):
     # frames and the semantic masks are deterministic: bitwise equal (same content digests)
     for step in ("frames", "segment", "masks"):
         assert ga[step].attrs["digest"] == gb[step].attrs["digest"], step
-    # Open3D's odometry and VoxelBlockGrid run multi-threaded reductions and hash maps, so poses are
+    # VoxelBlockGrid's multi-threaded hash map reorders vertices, and tracker sums may differ in the last bits: poses are
     # compared to 1e-6 and mesh vertices by content (sorted), not bitwise.
     np.testing.assert_allclose(ga["poses"]["poses"][:], gb["poses"]["poses"][:], atol=1e-6)
     va, vb = _sorted_vertices(ga["tsdf"]), _sorted_vertices(gb["tsdf"])

@@ -4,7 +4,7 @@ header: |
   With no overrides it runs the embedded synthetic room (exact ground truth).
 footer: |
   Examples:
-    semrecon run                                     # synthetic room, default tracker
+    semrecon run                                     # synthetic room, ICP tracker
     semrecon run tracker=groundtruth tsdf.voxel_size=0.01
     semrecon run -m tsdf.voxel_size=0.02,0.04        # a sweep (Hydra multirun)
     semrecon run dataset=redwood dataset.root=../shared/data/augmented_icl_livingroom1/clean_211frames \
@@ -19,7 +19,8 @@ template: |
   Groups:
     dataset    where frames come from: synthetic (default), scannet, rscan, tum, icl_nuim,
                sevenscenes, redwood, replica (set dataset.root, dataset.scene)
-    tracker    pose estimation: rgbd_odometry (Open3D, frame-to-keyframe), groundtruth, file
+    tracker    pose estimation: icp (default: numba point-to-plane ICP, frame-to-keyframe),
+               rgbd_odometry (Open3D multi-scale hybrid odometry), groundtruth, file
                (import a trajectory: tracker.path=<TUM txt | .log | ScanNet pose/>)
     keyframes  keyframe selection for the semantic steps: motion, every_n
     tsdf       TSDF fusion + marching cubes (voxel_size, trunc_voxels, depth_max, ...)
