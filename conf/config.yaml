@@ -7,6 +7,7 @@ defaults:
   - tsdf: default
   - segmenter: simulated
   - masks: default
+  - fusion: default
   - scoring: default
   - paths: default
   - runner: local

@@ -89,6 +89,8 @@ def write_run_outputs(
         os.path.join(output_dir, "trajectory.txt"),
         lambda tmp: write_tum_trajectory(tmp, fr["timestamps"][:], po["poses"][:]),
     )
+    if "labels" in refs:
+        _write_semantic_outputs(store.open(refs["labels"]), ts, output_dir)
     metrics: dict[str, Any] = {
         "dataset": ctx.dataset,
         "scene": ctx.scene,
@@ -103,6 +105,7 @@ def write_run_outputs(
         "mesh_vertices": int(ts["vertices"].shape[0]),
         **dict(sc.attrs["metrics"]),
         **(dict(store.open(refs["mask_score"]).attrs["metrics"]) if "mask_score" in refs else {"semantic_steps": "not run (no 2D labels or segmenter=none)"}),
+        **(dict(store.open(refs["labels"]).attrs["metrics"]) if "labels" in refs else {}),
         "timings_s": {k: round(o.seconds, 3) for k, o in outcomes.items()},
         "fps": {"tracking": po.attrs["timings"].get("fps"), "tsdf": ts.attrs["timings"].get("fps")},
         "steps": {
@@ -117,6 +120,18 @@ def write_run_outputs(
         lambda tmp: open(tmp, "w").write(json.dumps(metrics, indent=2, default=_json_default) + "\n"),
     )
     return metrics
+
+
+def _write_semantic_outputs(lb, ts, output_dir: str) -> None:
+    """semantic_mesh.ply (NYU40 palette), labels.txt (ScanNet benchmark format), instances.json."""
+    from tasks import label_fusion
+
+    labels = lb["vertex_labels"][:]
+    _atomic_write(os.path.join(output_dir, "semantic_mesh.ply"),
+                  lambda tmp: label_fusion.write_semantic_mesh_ply(tmp, ts["vertices"][:], ts["faces"][:], labels))  # fmt: skip
+    _atomic_write(os.path.join(output_dir, "labels.txt"), lambda tmp: label_fusion.write_labels_txt(tmp, labels))
+    _atomic_write(os.path.join(output_dir, "instances.json"),
+                  lambda tmp: label_fusion.write_instances_json(tmp, list(lb.attrs["instances"])))  # fmt: skip
 
 
 def _json_default(o: Any) -> Any:

@@ -18,7 +18,9 @@ from omegaconf import OmegaConf
 from flows.steps import SceneContext, Step, read_camera
 from flows.store import ArtifactWriter
 from tasks import geometric_segmentation as geoseg
-from tasks import mask_metrics, segmenter_sim, segmenters, semantic_map, semantic_objects
+from tasks import label_fusion, mask_metrics, segmenter_sim, segmenters, semantic_map, semantic_metrics, semantic_objects
+from tasks.camera import transform
+from tasks.scoring import pose_alignment
 from tasks.semantic_objects import PropagationParams
 from tasks.sequence import Frame
 
@@ -116,9 +118,46 @@ def _number(x) -> float | None:
     return None if x is None or not np.isfinite(x) else float(x)
 
 
+def compute_labels(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
+    """Label fusion (the SemanticFusion-style baseline): consistent masks voted onto the TSDF mesh's
+    vertices with a depth test, then scored on the ground-truth mesh's vertices (ScanNet rules)."""
+    fr, po, ts, ms = inputs["frames"], inputs["poses"], inputs["tsdf"], inputs["masks"]
+    f = OmegaConf.to_container(ctx.cfg.fusion, resolve=True)
+    transfer_m = float(f.pop("transfer_distance_m"))
+    poses, keys, vertices = po["poses"][:], ms["keyframes"][:], ts["vertices"][:]
+    keyframes = ((ms["labels"][k], ms["probability"][k], ms["instances"][k], fr["depth"][i], poses[i]) for k, i in enumerate(keys))
+    fused = label_fusion.fuse_labels(vertices, keyframes, read_camera(fr), label_fusion.FusionParams(**f))
+    w.put("vertex_labels", fused.labels)
+    w.put("vertex_instances", fused.instances)
+    w.put("confidence", fused.confidence)
+    w.attrs["instances"] = label_fusion.instance_records(fused)
+    metrics: dict = {"labelled_vertex_share": float((fused.labels > 0).mean()) if len(fused.labels) else 0.0}
+    gt_poses = fr["gt_poses"][:]
+    both = np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1) & np.all(np.isfinite(gt_poses.reshape(len(poses), -1)), axis=1)
+    if "gt_vertex_labels" in fr and both.sum() >= 3:
+        # The mesh lives in the tracker's frame: bring it into the ground truth's, as the score step does.
+        aligned = transform(pose_alignment(poses[both], gt_poses[both]), vertices.astype(np.float64))
+        gt_v, gt_l = fr["gt_vertices"][:], fr["gt_vertex_labels"][:]
+        near = label_fusion.nearest_vertex(aligned, gt_v, transfer_m)
+        pred = np.where(near >= 0, fused.labels[np.maximum(near, 0)], 0)
+        conf = semantic_metrics.confusion_matrix(gt_l, pred)  # ScanNet rules: unreconstructed = error
+        # A short sequence reconstructs part of the room: the same score on the reconstructed part.
+        conf_rec = semantic_metrics.confusion_matrix(gt_l[near >= 0], pred[near >= 0])
+        metrics.update(
+            labelfusion_miou=_number(semantic_metrics.miou(conf)),
+            labelfusion_macc=_number(semantic_metrics.macc(conf)),
+            labelfusion_miou_reconstructed=_number(semantic_metrics.miou(conf_rec)),
+            labelfusion_macc_reconstructed=_number(semantic_metrics.macc(conf_rec)),
+            gt_vertices_reconstructed_share=float((near >= 0).mean()),
+        )
+        w.put("gt_confusion", conf)
+    w.attrs["metrics"] = metrics
+
+
 SEMANTIC_STEPS = (
     Step("segment", f"{segmenters.VERSION}.{segmenter_sim.VERSION}", ("segmenter",), ("frames", "poses"), compute_segment),
     Step("masks", f"{semantic_map.VERSION}.{semantic_objects.VERSION}.{geoseg.VERSION}", ("masks",),
          ("frames", "poses", "segment"), compute_masks),  # fmt: skip
     Step("mask_score", mask_metrics.VERSION, (), ("frames", "segment", "masks"), compute_mask_score),
+    Step("labels", label_fusion.VERSION, ("fusion",), ("frames", "poses", "tsdf", "masks"), compute_labels),
 )

@@ -35,6 +35,7 @@ def test_changing_the_voxel_size_recomputes_tsdf_and_score_but_not_the_poses(sma
     b = reconstruct(small_cfg("tsdf.voxel_size=0.04"), str(tmp_path / "b")).metrics
     assert {k: v["cached"] for k, v in b["steps"].items()} == {
         "frames": True, "poses": True, "tsdf": False, "score": False, "segment": True, "masks": True, "mask_score": True,
+        "labels": False,
     }  # fmt: skip
     assert a["steps"]["poses"]["uri"] == b["steps"]["poses"]["uri"]
     assert a["steps"]["tsdf"]["uri"] != b["steps"]["tsdf"]["uri"]
@@ -55,6 +56,16 @@ def test_metrics_json_holds_the_documented_keys(small_cfg, tmp_path):
     assert m["ate_rmse_m"] < 0.05  # a short, smooth synthetic path
 
 
+def test_the_labelled_mesh_is_written_in_scannet_formats_and_scored(small_cfg, tmp_path):
+    m = reconstruct(small_cfg(), str(tmp_path / "run")).metrics
+    labels = (tmp_path / "run" / "labels.txt").read_text().split()
+    assert len(labels) == m["mesh_vertices"] and all(0 <= int(x) <= 40 for x in labels)
+    assert (tmp_path / "run" / "semantic_mesh.ply").stat().st_size > 0
+    assert json.loads((tmp_path / "run" / "instances.json").read_text())["instances"] is not None
+    for key in ("labelfusion_miou", "labelfusion_macc", "labelfusion_miou_reconstructed"):
+        assert 0 <= m[key] <= 1, key
+
+
 def test_the_trajectory_is_written_in_tum_format(small_cfg, tmp_path):
     from tasks.io.trajectory import read_tum_trajectory
 
@@ -68,7 +79,7 @@ def test_the_store_lists_what_the_run_produced(small_cfg, tmp_path):
     cfg = small_cfg()
     reconstruct(cfg, str(tmp_path / "run"))
     store = ArtifactStore(cfg.paths.store)
-    steps = ["frames", "poses", "tsdf", "score", "segment", "masks", "mask_score"]
+    steps = ["frames", "poses", "tsdf", "score", "segment", "masks", "mask_score", "labels"]
     assert [r.step for r in store.list(dataset="synthetic", scene="room0000")] == sorted(steps)
 
 
@@ -78,7 +89,7 @@ def test_a_mask_threshold_sweep_recomputes_only_the_masks_and_their_scores(small
     b = reconstruct(small_cfg(*kf, "masks.t_iou=0.3"), str(tmp_path / "b")).metrics
     computed = {k for k, v in b["steps"].items() if not v["cached"]}
     # mask_score is reused too when the new masks come out byte-identical (content digests)
-    assert "masks" in computed and computed <= {"masks", "mask_score"}
+    assert "masks" in computed and computed <= {"masks", "mask_score", "labels"}
     assert b["mask_keyframes"] == 4
     for key in ("mask_miou_raw", "mask_miou_filtered", "mask_miou_consistent", "mask_coverage_consistent"):
         assert 0 <= b[key] <= 1

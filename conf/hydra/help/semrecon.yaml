@@ -26,6 +26,7 @@ template: |
     tsdf       TSDF fusion + marching cubes (voxel_size, trunc_voxels, depth_max, ...)
     segmenter  learned masks R_rgb: simulated (default), oracle, none; oracle/simulated need 2D labels
     masks      R_d + R* + the sparse semantic object map (t_iou, t_p1, t_p2, ...)
+    fusion     label fusion of the consistent masks onto the mesh (count | bayes votes)
     scoring    ATE/RPE and reconstruction accuracy/completeness/F-score settings
     paths      store (artifact root) and outputs (run folders)
     runner     orchestrator (prefect | none) and progress bars
