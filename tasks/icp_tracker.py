@@ -21,7 +21,7 @@ Per frame:
    too far from the prediction. A failed registration to the keyframe is retried against the
    previous frame (the nearest view); if that fails too, the frame keeps the predicted pose,
    is flagged lost (never silently wrong) and tracking re-anchors on it.
-4. Keyframe switch after ``keyframe_translation_m`` / ``keyframe_rotation_deg`` of motion from the
+4. Keyframe switch after ``keyframe_translation_m`` / ``keyframerotation_deg`` of motion from the
    keyframe or when less than ``keyframe_min_overlap`` of the frame lands on it: drift
    accumulates only at keyframe changes, not every frame.
 
@@ -48,7 +48,7 @@ from tasks import icp_kernels as K
 from tasks.camera import PinholeCamera
 from tasks.icp_frames import FramePyramid, build_pyramid
 from tasks.icp_structure import axis_clusters, manhattan_frame, manhattan_normal_equations
-from tasks.tracking import TrackingResult
+from tasks.tracking import TrackingResult, rotation_deg
 
 VERSION = "1"
 
@@ -74,7 +74,7 @@ class ICPParams:
     photometric_max_depth_diff_m: float = 0.05  # occlusion gate of the intensity term
     convergence_eps: float = 5e-5  # stop a level when the update is below (metres and radians)
     keyframe_translation_m: float = 0.20  # new keyframe after this much motion from the keyframe ...
-    keyframe_rotation_deg: float = 20.0  # ... or this much rotation ...
+    keyframerotation_deg: float = 20.0  # ... or this much rotation ...
     keyframe_min_overlap: float = 0.5  # ... or when fewer source pixels than this share land on the keyframe
     min_valid_depth_share: float = 0.05  # lost when fewer pixels than this have depth
     min_inlier_share: float = 0.3  # lost when fewer valid source pixels than this share match
@@ -120,11 +120,6 @@ def _inv(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = T[:3, :3].T
     out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
     return out
-
-
-def _rotation_deg(T: np.ndarray) -> float:
-    c = (np.trace(T[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def _orthonormalize(T: np.ndarray) -> np.ndarray:
@@ -273,8 +268,8 @@ class ICPTracker:
             return pose, f"ICP rms {reg.rms_m * 1e3:.1f} mm > {p.max_rms_m * 1e3:.1f} mm"
         if reg.conditioning < p.min_conditioning:
             return pose, f"degenerate geometry (conditioning {reg.conditioning:.1e} < {p.min_conditioning:.0e})"
-        if np.linalg.norm(d[:3, 3]) > p.max_jump_m or _rotation_deg(d) > p.max_jump_deg:
-            return pose, f"jump of {np.linalg.norm(d[:3, 3]):.2f} m / {_rotation_deg(d):.1f} deg from the prediction"
+        if np.linalg.norm(d[:3, 3]) > p.max_jump_m or rotation_deg(d) > p.max_jump_deg:
+            return pose, f"jump of {np.linalg.norm(d[:3, 3]):.2f} m / {rotation_deg(d):.1f} deg from the prediction"
         return pose, ""
 
     def _find_manhattan(self, frame: FramePyramid, pose: np.ndarray) -> None:
@@ -338,7 +333,7 @@ class ICPTracker:
         rel = _inv(self.ref_pose) @ pose
         kf_why = kf_why or (
             "translation" if np.linalg.norm(rel[:3, 3]) > p.keyframe_translation_m
-            else "rotation" if _rotation_deg(rel) > p.keyframe_rotation_deg
+            else "rotation" if rotation_deg(rel) > p.keyframerotation_deg
             else "overlap" if reg.overlap < p.keyframe_min_overlap
             else ""
         )

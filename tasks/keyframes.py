@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from tasks.trajectory_metrics import rotation_angle
+
 VERSION = "1"
 
 
 def _rotation_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(np.degrees(rotation_angle(R)))
 
 
 def select_keyframes(

@@ -17,7 +17,7 @@ from typing import Callable, Iterable, Optional
 import numpy as np
 
 from tasks.camera import PinholeCamera
-from tasks.trajectory_metrics import associate
+from tasks.trajectory_metrics import associate, rotation_angle
 
 VERSION = "2"
 
@@ -30,7 +30,7 @@ class OdometryParams:
     depth_outlier_trunc: float = 0.07  # metres: correspondence gate of the geometric term
     method: str = "hybrid"  # hybrid | point_to_plane | intensity
     keyframe_translation_m: float = 0.10  # re-anchor the reference after this much motion ...
-    keyframe_rotation_deg: float = 10.0  # ... or this much rotation
+    keyframerotation_deg: float = 10.0  # ... or this much rotation
     min_fitness: float = 0.3  # below: the frame is lost (too few inlier correspondences)
     max_jump_m: float = 0.25  # a correction this far from the constant-velocity prediction is lost too
     reanchor_after: int = 3  # lost this many frames in a row: restart tracking from the current frame
@@ -48,9 +48,9 @@ class TrackingResult:
     notes: list[str] = field(default_factory=list)
 
 
-def _rotation_deg(T: np.ndarray) -> float:
-    c = (np.trace(T[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+def rotation_deg(T: np.ndarray) -> float:
+    """Rotation angle in degrees of a 4x4 pose or its 3x3 rotation block."""
+    return float(np.degrees(rotation_angle(T[:3, :3])))
 
 
 def track_rgbd_odometry(
@@ -128,7 +128,7 @@ def track_rgbd_odometry(
                 rel is None
                 or streak >= params.reanchor_after
                 or (not lost[i] and np.linalg.norm(rel[:3, 3]) > params.keyframe_translation_m)
-                or (not lost[i] and _rotation_deg(rel) > params.keyframe_rotation_deg)
+                or (not lost[i] and rotation_deg(rel) > params.keyframerotation_deg)
             ):
                 ref_img, ref_pose = img, pose
             poses[i], fitness[i], prev_pose = pose, fit, pose
