@@ -21,7 +21,7 @@ Per frame:
    too far from the prediction. A failed registration to the keyframe is retried against the
    previous frame (the nearest view); if that fails too, the frame keeps the predicted pose,
    is flagged lost (never silently wrong) and tracking re-anchors on it.
-4. Keyframe switch after ``keyframe_translation_m`` / ``keyframerotation_deg`` of motion from the
+4. Keyframe switch after ``keyframe_translation_m`` / ``keyframe_rotation_deg`` of motion from the
    keyframe or when less than ``keyframe_min_overlap`` of the frame lands on it: drift
    accumulates only at keyframe changes, not every frame.
 
@@ -74,7 +74,7 @@ class ICPParams:
     photometric_max_depth_diff_m: float = 0.05  # occlusion gate of the intensity term
     convergence_eps: float = 5e-5  # stop a level when the update is below (metres and radians)
     keyframe_translation_m: float = 0.20  # new keyframe after this much motion from the keyframe ...
-    keyframerotation_deg: float = 20.0  # ... or this much rotation ...
+    keyframe_rotation_deg: float = 20.0  # ... or this much rotation ...
     keyframe_min_overlap: float = 0.5  # ... or when fewer source pixels than this share land on the keyframe
     min_valid_depth_share: float = 0.05  # lost when fewer pixels than this have depth
     min_inlier_share: float = 0.3  # lost when fewer valid source pixels than this share match
@@ -333,7 +333,7 @@ class ICPTracker:
         rel = _inv(self.ref_pose) @ pose
         kf_why = kf_why or (
             "translation" if np.linalg.norm(rel[:3, 3]) > p.keyframe_translation_m
-            else "rotation" if rotation_deg(rel) > p.keyframerotation_deg
+            else "rotation" if rotation_deg(rel) > p.keyframe_rotation_deg
             else "overlap" if reg.overlap < p.keyframe_min_overlap
             else ""
         )

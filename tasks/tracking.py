@@ -30,7 +30,7 @@ class OdometryParams:
     depth_outlier_trunc: float = 0.07  # metres: correspondence gate of the geometric term
     method: str = "hybrid"  # hybrid | point_to_plane | intensity
     keyframe_translation_m: float = 0.10  # re-anchor the reference after this much motion ...
-    keyframerotation_deg: float = 10.0  # ... or this much rotation
+    keyframe_rotation_deg: float = 10.0  # ... or this much rotation
     min_fitness: float = 0.3  # below: the frame is lost (too few inlier correspondences)
     max_jump_m: float = 0.25  # a correction this far from the constant-velocity prediction is lost too
     reanchor_after: int = 3  # lost this many frames in a row: restart tracking from the current frame
@@ -128,7 +128,7 @@ def track_rgbd_odometry(
                 rel is None
                 or streak >= params.reanchor_after
                 or (not lost[i] and np.linalg.norm(rel[:3, 3]) > params.keyframe_translation_m)
-                or (not lost[i] and rotation_deg(rel) > params.keyframerotation_deg)
+                or (not lost[i] and rotation_deg(rel) > params.keyframe_rotation_deg)
             ):
                 ref_img, ref_pose = img, pose
             poses[i], fitness[i], prev_pose = pose, fit, pose
