@@ -38,6 +38,15 @@ different voxel grids.
 (d) ``SemanticReconNet(config)``: MinkUNet + SP-Block; ``forward(x, views)`` -> per-voxel
 logits (a ``SparseTensor`` on ``x``'s coordinates). ``config.use_2d=False`` builds the 3D
 branch alone (no SP-Block parameters).
+
+(e) Stages, so the flow can cache each (``flows/network_steps.py``); ``forward`` is exactly their
+composition (``tests/nn/test_sp_block_stages.py``): ``SPBlock.feature_pyramid(views)`` (maps
+L1..L4 per view) -> ``SPBlock.project(x, views, fmaps, origin)`` (per encoder level: B_k rows,
+view index, sampled features) -> ``SPBlock.fuse(x, volumes)`` (per level: DoT + max over views,
+one row per voxel) -> ``SPBlock.extras`` + ``SemanticReconNet.decode(x, extra)`` (MinkUNet ->
+logits). Each stage needs only ``x``'s coordinates and the previous stage's tensors; the coarse
+coordinate sets are rebuilt identically in a fresh ``CoordinateManager``. ``origin`` (m) is that
+of ``x``'s voxel coordinates when they were not made from ``config.origin``.
 """
 
 from __future__ import annotations
@@ -213,12 +222,14 @@ class SPBlock(nn.Module):
         return scale_intrinsics(K, feature_hw[1] / image_hw[1], feature_hw[0] / image_hw[0])
 
     def volume(self, coords: torch.Tensor, stride: int, fmaps: torch.Tensor, views: Views,
-               image_stride: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+               image_stride: int, origin=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The level's per-view volume (the paper's N x C x V, sparse): ``rows`` (M,) voxel row
         in ``coords``, ``view`` (M,) view index, ``feats`` (M, C) sampled features, one entry
-        per (voxel, view) pair in B_k. ``fmaps`` (V, C, h, w) are the level's maps."""
+        per (voxel, view) pair in B_k. ``fmaps`` (V, C, h, w) are the level's maps; ``origin``
+        (m) that of the voxel coordinates (None: the config's)."""
         cfg = self.config
-        centres = voxel_centres(coords, stride, cfg.voxel_size, cfg.origin)
+        centres = voxel_centres(coords, stride, cfg.voxel_size,
+                                cfg.origin if origin is None else origin)
         Kf = self.feature_intrinsics(views.intrinsics.double(), views.image_size,
                                      fmaps.shape[-2:], image_stride)
         tol = cfg.depth_tolerance * stride * cfg.voxel_size
@@ -239,33 +250,69 @@ class SPBlock(nn.Module):
             return empty, empty, fmaps.new_zeros((0, fmaps.shape[1]))
         return torch.cat(rows), torch.cat(view), torch.cat(feats)
 
-    def forward(self, x: SparseTensor, views: Views | None) -> dict[int, SparseTensor]:
-        cfg = self.config
+    # The forward pass in stages, each cacheable on its own (flows/network_steps.py); forward()
+    # is their composition. Levels are keyed by encoder level l = 4, 3, 2, 1 (pyramid L1..L4).
+    def level_strides(self, x: SparseTensor) -> dict[int, int]:
+        """Tensor stride of encoder levels 1..4, their coordinate sets made in ``x``'s manager
+        exactly as the MinkUNet encoder's strided convolutions make them."""
         if x.stride != 1:
             raise ValueError("the SP-Block needs the voxel tensor at stride 1")
         strides, s = {}, 1
-        for lvl in range(1, 5):  # the encoder's coordinate sets (cached in x's manager)
+        for lvl in range(1, 5):
             s = x.manager.downsample(s, 2)
             strides[lvl] = s
-        fmaps = None
-        if views is not None and len(views) > 0:
-            fmaps = self.pyramid(views.images.to(x.feats.dtype))
+        return strides
+
+    def feature_pyramid(self, views: Views, dtype=torch.float32) -> list[torch.Tensor] | None:
+        """Stage 1: maps L1..L4, each (V, C_i, h_i, w_i); None without views."""
+        if views is None or len(views) == 0:
+            return None
+        return self.pyramid(views.images.to(dtype))
+
+    def project(self, x: SparseTensor, views: Views, fmaps: list[torch.Tensor], origin=None
+                ) -> dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Stage 2: per encoder level, ``volume``'s (rows into the level's coordinates, view
+        index, sampled features) of the (voxel, view) pairs in B_k."""
+        strides = self.level_strides(x)
         out = {}
-        for i, dot, c_out, img_stride in zip(PAPER_LEVELS, self.dot, cfg.dot_channels,
-                                             self.pyramid.strides):
+        for i, img_stride in zip(PAPER_LEVELS, self.pyramid.strides):
+            lvl = encoder_level(i)
+            s = strides[lvl]
+            out[lvl] = self.volume(x.manager.coords(s), s, fmaps[i - 1], views, img_stride, origin)
+        return out
+
+    def fuse(self, x: SparseTensor, volumes: dict | None) -> dict[int, torch.Tensor]:
+        """Stage 3 (DoT + max over views): per encoder level, features (N_l, dot_channels) of
+        every voxel of the level; zeros where no view sees it (or ``volumes`` is None)."""
+        strides = self.level_strides(x)
+        out = {}
+        for i, dot, c_out in zip(PAPER_LEVELS, self.dot, self.config.dot_channels):
             lvl = encoder_level(i)
             s = strides[lvl]
             coords = x.manager.coords(s)
             n = coords.shape[0]
             pooled = x.feats.new_zeros((n, c_out))
-            if fmaps is not None:
-                rows, view, feats = self.volume(coords, s, fmaps[i - 1], views, img_stride)
+            if volumes is not None:
+                rows, view, feats = volumes[lvl]
                 if rows.numel() >= 2 or (rows.numel() == 1 and not self.training):
                     stacked = torch.cat([view.unsqueeze(1), coords[rows, 1:]], dim=1)
-                    y = dot(SparseTensor(feats, stacked, stride=s))
+                    y = dot(SparseTensor(feats.to(x.feats.dtype), stacked, stride=s))
                     pooled = segment_max(y.feats, rows, n)
-            out[lvl] = SparseTensor(pooled, stride=s, manager=x.manager)
+            out[lvl] = pooled
         return out
+
+    def extras(self, x: SparseTensor, pooled: dict[int, torch.Tensor]) -> dict[int, SparseTensor]:
+        """The fused features as ``SparseTensor``s on ``x``'s coordinate sets (MinkUNet's
+        ``extra``)."""
+        strides = self.level_strides(x)
+        return {lvl: SparseTensor(f, stride=strides[lvl], manager=x.manager)
+                for lvl, f in pooled.items()}
+
+    def forward(self, x: SparseTensor, views: Views | None, origin=None
+                ) -> dict[int, SparseTensor]:
+        fmaps = self.feature_pyramid(views, x.feats.dtype)
+        volumes = None if fmaps is None else self.project(x, views, fmaps, origin)
+        return self.extras(x, self.fuse(x, volumes))
 
 
 class SemanticReconNet(nn.Module):
@@ -285,10 +332,15 @@ class SemanticReconNet(nn.Module):
         self.unet = MinkUNet(cfg.minkunet.with_extra(cfg.extra_channels))
         self.sp_block = SPBlock(cfg.sp_block) if cfg.use_2d else None
 
-    def forward(self, x: SparseTensor, views: Views | None = None) -> SparseTensor:
+    def forward(self, x: SparseTensor, views: Views | None = None, origin=None) -> SparseTensor:
+        """``origin``: of ``x``'s voxel coordinates (None: ``config.sp_block.origin``)."""
         extra = None
         if self.sp_block is not None:
-            extra = self.sp_block(x, views)
+            extra = self.sp_block(x, views, origin)
+        return self.decode(x, extra)
+
+    def decode(self, x: SparseTensor, extra: dict[int, SparseTensor] | None) -> SparseTensor:
+        """Stage 4: MinkUNet on ``x`` with the SP-Block's fused features (None: 3D alone)."""
         return self.unet(x, extra)
 
 
