@@ -19,8 +19,9 @@ the 12 keyframes see nearly the same view), ground-truth poses, keyframes every 
   5 cm; none = unlabelled = error), ScanNet-rule 3D mIoU; 3D instance AP50 / AP25 where the masks
   carry map object ids; 3D scores only on the ground-truth vertices a keyframe saw (60 frames
   cover part of each room); "oracle" = the ground-truth 2D labels through the same fusion;
-* the time per keyframe of each step (2 shared cores: indicative only), and a sweep over the
-  simulator's strength printed as a table and plotted to ``--plot``.
+* the time per keyframe of each step (per frame for the TSDF; 2 shared cores: indicative only),
+  and a sweep over the simulator's strength printed as tables (2D mIoU / consistency of every
+  mask set; 3D label-fusion mIoU from raw, filtered and final masks) and plotted to ``--plot``.
 
 Run from the repository root:
     .venv/bin/python benchmarks/masks.py --plot /tmp/masks_strength.png
@@ -44,7 +45,7 @@ import numpy as np  # noqa: E402
 from tasks import label_fusion as lf  # noqa: E402
 from tasks.geometric_segmentation import GeometricSegParams, segment_depth  # noqa: E402
 from tasks.mesh_metrics import observed_mask  # noqa: E402
-from tasks.mask_metrics import ConsistencyTracker, MaskScorer, PredictedInstance, instance_ap  # noqa: E402
+from tasks.mask_metrics import ConsistencyParams, ConsistencyTracker, MaskScorer, PredictedInstance, instance_ap  # noqa: E402
 from tasks.segmenter_sim import DEFAULT_STRENGTH, SimulatedParams  # noqa: E402
 from tasks.segmenter_sim import VERSION as SIM_VERSION  # noqa: E402
 from tasks.segmenters import SimulatedSegmenter, filter_segmentation, from_ground_truth  # noqa: E402
@@ -55,6 +56,7 @@ from tasks.tsdf_mesh import TSDFParams, fuse_tsdf  # noqa: E402
 
 GEO = GeometricSegParams(normal_smoothing_px=3)
 METHODS = ("raw", "filtered", "paper", "online", "final")
+CURVE_3D = ("raw", "filtered", "final")  # the strength sweep's 3D columns
 ALL = ("oracle",) + METHODS
 
 
@@ -86,7 +88,9 @@ def load_scene(seed, args, timer):
         if i % args.every == 0:
             dseg = timer.run("R_d segment_depth", segment_depth, f.depth, cam, GEO)
             kfs.append((i, f.labels, f.instances, f.depth, f.pose, dseg))
-    mesh = fuse_tsdf(frames, cam, TSDFParams(voxel_size=0.02)).mesh
+    if args.no_3d or args.profile:  # 2D only: no mesh
+        return dict(seed=seed, cam=cam, kfs=kfs, mesh=None, gt=None, obs=None)
+    mesh = timer.run("TSDF fuse + mesh (per frame)", fuse_tsdf, frames, cam, TSDFParams(voxel_size=0.02), n=len(frames)).mesh
     gt = seq.ground_truth()
     # 3D scores on the ground-truth vertices some keyframe saw: the 60 frames cover part of the room
     obs = observed_mask(gt.vertices, [k[4] for k in kfs], (k[3] for k in kfs), cam, 0.05)
@@ -94,8 +98,10 @@ def load_scene(seed, args, timer):
 
 
 def evaluate(scenes, strength, timer, with_3d=True, fusion_modes=("count",), methods=METHODS,
-             prop: PropagationParams = PropagationParams()):
-    """Scores of ``methods`` at one strength: {method: {metric: value}}."""
+             prop: PropagationParams = PropagationParams(), methods_3d=None):
+    """Scores of ``methods`` at one strength: {method: {metric: value}}; 3D for ``methods_3d``
+    (default: all of ``methods``)."""
+    methods_3d = methods if methods_3d is None else methods_3d
     sc = {m: MaskScorer() for m in methods}
     ct = {m: ConsistencyTracker() for m in methods}
     conf3d = defaultdict(list)
@@ -128,7 +134,7 @@ def evaluate(scenes, strength, timer, with_3d=True, fusion_modes=("count",), met
         if not with_3d:
             continue
         gt, V, obs = s["gt"], s["mesh"].vertices, s["obs"]
-        for m in methods:
+        for m in methods_3d:
             for mode in fusion_modes:
                 fp = lf.FusionParams(mode=mode)
                 kf_iter = ((lm, pm, im, k[3], k[4]) for (lm, pm, im), k in zip(preds[m], kfs))
@@ -154,6 +160,108 @@ def evaluate(scenes, strength, timer, with_3d=True, fusion_modes=("count",), met
     return res
 
 
+def profile_inconsistency(scenes, strength, methods=("online", "final"), prop: PropagationParams = PropagationParams()):
+    """Where the inconsistency left after propagation comes from. Observations as
+    ``ConsistencyTracker`` counts them (a benchmark-class GT instance covering >= 200 px of a
+    keyframe, >= half of them labelled; label = majority); an observation disagrees when its label
+    is not its instance's overall one. Returned per method: rows (class, q, factor, disagrees,
+    overall label right, instance key) of the instances with >= 2 observations, q = the partial-view
+    score of the instance's oracle mask in that keyframe (``tasks.view_quality``)."""
+    from tasks.labels import SCANNET20_IDS
+    from tasks.view_quality import partial_view_scores
+
+    P = ConsistencyParams()
+    sim = SimulatedSegmenter(SimulatedParams(seed=0, strength=strength))
+    obs = {m: defaultdict(list) for m in methods}  # key -> [(class, q, factor, votes)]
+    for s in scenes:
+        cam, kfs = s["cam"], s["kfs"]
+        oracles = [from_ground_truth(k[1], k[2]) for k in kfs]
+        raws = [sim.corrupt(o, k[3], k[0]).stripped() for o, k in zip(oracles, kfs)]
+        ins_ = [(filter_segmentation(r, k[5]), k[3], k[4], r) for r, k in zip(raws, kfs)]
+        outs = {"online": list(propagate(ins_, cam, prop)), "final": list(propagate(ins_, cam, prop, final_pass=True))}
+        for k, (o, kf) in enumerate(zip(oracles, kfs)):
+            pv = partial_view_scores(o.instance_map, kf[3])
+            factors = np.stack([pv["cut"], pv["occlusion"], pv["far"], pv["small"]], axis=1)
+            for det in range(1, o.num_instances + 1):
+                gid, cls = int(o.source_ids[det]), int(o.classes[det])
+                m_ = kf[2] == gid
+                if m_.sum() < P.min_pixels or cls not in SCANNET20_IDS:
+                    continue
+                for meth in methods:
+                    lab = outs[meth][k].labels[m_].astype(np.int64)
+                    lab = lab[lab > 0]
+                    if lab.size < P.min_labelled_share * m_.sum():
+                        continue
+                    fac = ("cut", "occluded", "far", "small")[int(np.argmax(factors[det]))] if pv["q"][det] > 0 else "full"
+                    obs[meth][(s["seed"], gid)].append((cls, float(pv["q"][det]), fac, np.bincount(lab, minlength=41)))
+    rows = {}
+    for meth in methods:
+        out = []
+        for key, o in obs[meth].items():
+            if len(o) < 2:
+                continue
+            overall = int(np.sum([v for *_, v in o], axis=0).argmax())
+            for cls, q, fac, v in o:
+                out.append((cls, q, fac, int(v.argmax()) != overall, overall == cls, key, int(v.argmax()), overall))
+        rows[meth] = out
+    return rows
+
+
+def print_profile(rows):
+    from tasks.labels import NYU40_NAMES
+
+    for meth, r in rows.items():
+        keys = sorted({x[5] for x in r})
+        per_inst = {k: [x for x in r if x[5] == k] for k in keys}
+        cons = {k: 1 - np.mean([x[3] for x in v]) for k, v in per_inst.items()}
+        n = len(keys)
+        print(f"\n{meth}: {n} instances, {len(r)} observations, consistency {100 * np.mean(list(cons.values())):.1f} %; "
+              "lost points = share of 1 - consistency owed to the row")
+        print(f"  {'GT class':<16}{'inst':>5}{'obs':>6}{'disagree':>9}{'lost pts':>9}{'overall wrong':>14}")
+        classes = sorted({x[0] for x in r}, key=lambda c: -sum(1 - cons[k] for k in keys if per_inst[k][0][0] == c))
+        for c in classes:
+            ks = [k for k in keys if per_inst[k][0][0] == c]
+            o = [x for k in ks for x in per_inst[k]]
+            lost = 100 * sum(1 - cons[k] for k in ks) / n
+            wrong = sum(not per_inst[k][0][4] for k in ks)
+            print(f"  {NYU40_NAMES[c]:<16}{len(ks):>5}{len(o):>6}{100 * np.mean([x[3] for x in o]):>8.1f}%{lost:>9.2f}{wrong:>10d} inst")
+        print(f"  {'view':<16}{'obs':>11}{'disagree':>9}")
+        for lo, hi in ((0, 1e-9), (1e-9, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 1.01)):
+            o = [x for x in r if lo <= x[1] < hi]
+            name = "q = 0 (full)" if hi < 1e-6 else f"q in [{lo:.2f}, {min(hi, 1):.2f})"
+            if o:
+                print(f"  {name:<16}{len(o):>11}{100 * np.mean([x[3] for x in o]):>8.1f}%")
+        for fac in ("cut", "occluded", "far", "small"):
+            o = [x for x in r if x[2] == fac and x[1] >= 0.25]
+            if o:
+                print(f"  {'q>=.25, ' + fac:<16}{len(o):>11}{100 * np.mean([x[3] for x in o]):>8.1f}%")
+        wrong = [x for x in r if not x[4]]
+        print(f"  observations of instances whose overall label is wrong: {len(wrong)} "
+              f"({100 * np.mean([x[3] for x in wrong]) if wrong else 0:.1f} % disagree)")
+        pairs = defaultdict(int)
+        for x in r:
+            if x[3]:
+                pairs[(x[0], x[7], x[6])] += 1
+        top = sorted(pairs.items(), key=lambda kv: -kv[1])[:8]
+        print("  disagreeing observations, GT class: overall label -> observed label (count): "
+              + ", ".join(f"{NYU40_NAMES[g]}: {NYU40_NAMES[a]} -> {NYU40_NAMES[b]} ({n})" for (g, a, b), n in top))
+
+
+def propagation_params(overrides) -> PropagationParams:
+    """``PropagationParams`` with FIELD=VALUE overrides, each value cast to its field's default type."""
+    import dataclasses
+
+    kw = {}
+    defaults = PropagationParams()
+    for o in overrides:
+        k, _, v = o.partition("=")
+        if k not in {f.name for f in dataclasses.fields(PropagationParams)}:
+            raise SystemExit(f"--set {o}: PropagationParams has no field {k!r}")
+        cur = getattr(defaults, k)
+        kw[k] = (v.lower() in ("1", "true", "yes")) if isinstance(cur, bool) else type(cur)(v)
+    return dataclasses.replace(defaults, **kw)
+
+
 def fmt(x, pct=True):
     if x is None or (isinstance(x, float) and np.isnan(x)):
         return "-"
@@ -171,6 +279,10 @@ def main() -> None:
     ap.add_argument("--strengths", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0])
     ap.add_argument("--plot", type=str, default="", help="PNG path of the strength curve")
     ap.add_argument("--no-3d", action="store_true", help="skip the mesh, label fusion and 3D scores")
+    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="PropagationParams overrides for the online / final masks, e.g. view_discount=1.5")
+    ap.add_argument("--profile", action="store_true",
+                    help="only: where the inconsistency of the propagated masks comes from (class, view) at the default strength")
     args = ap.parse_args()
 
     timer = Timer()
@@ -182,8 +294,15 @@ def main() -> None:
           f"simulated segmenter v{SIM_VERSION}; scenes rendered + meshed in {time.perf_counter() - t0:.0f} s")
 
     default = DEFAULT_STRENGTH
+    prop = propagation_params(args.set)
+    if args.set:
+        print(f"propagation overrides: {args.set}")
+    if args.profile:
+        print_profile(profile_inconsistency(scenes, default, prop=prop))
+        print(f"total {time.perf_counter() - t0:.0f} s")
+        return
     with_3d = not args.no_3d
-    res = evaluate(scenes, default, timer, with_3d, fusion_modes=("count", "bayes") if with_3d else (), methods=ALL)
+    res = evaluate(scenes, default, timer, with_3d, fusion_modes=("count", "bayes") if with_3d else (), methods=ALL, prop=prop)
     print(f"\nAt the default strength {default} (2D pooled over {nkf} keyframes; %):")
     head = f"{'masks':<10}{'mIoU':>7}{'cover':>7}{'pixAcc':>7}{'consist':>8}{'switch':>7}{'inst':>5}"
     if with_3d:
@@ -207,25 +326,36 @@ def main() -> None:
         print(f"  {name:<28}{timer.ms(name):>8.1f}")
 
     curve = {}
-    for s in args.strengths:
-        curve[s] = res if s == default else evaluate(scenes, s, Timer(), with_3d=False)
+    for s in args.strengths:  # 3D from raw, filtered and the final propagated masks only (vote counting)
+        curve[s] = res if s == default else evaluate(scenes, s, Timer(), with_3d=with_3d, methods=METHODS, prop=prop,
+                                                        fusion_modes=("count",) if with_3d else (), methods_3d=CURVE_3D)
     print("\nStrength sweep (2D mIoU % / consistency %):")
     print(f"{'strength':<9}" + "".join(f"{m:>16}" for m in METHODS))
     for s, r in curve.items():
         print(f"{s:<9.2f}" + "".join(f"{fmt(r[m]['miou']):>8}/{fmt(r[m]['consistency']):>7}" for m in METHODS))
+    if with_3d:
+        print("\nStrength sweep, 3D label-fusion mIoU % (vote counting, observed GT vertices):")
+        print(f"{'strength':<9}" + "".join(f"{m:>10}" for m in CURVE_3D))
+        for s, r in curve.items():
+            print(f"{s:<9.2f}" + "".join(f"{fmt(r[m].get('miou3d_count')):>10}" for m in CURVE_3D))
     if args.plot:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        fig, axes = plt.subplots(1, 3 if with_3d else 2, figsize=(15 if with_3d else 10, 4))
         xs = list(curve)
         for m in METHODS:
             axes[0].plot(xs, [100 * curve[s][m]["miou"] for s in xs], marker="o", label=m)
             axes[1].plot(xs, [100 * curve[s][m]["consistency"] for s in xs], marker="o", label=m)
         axes[0].set(xlabel="simulator strength", ylabel="2D mIoU (%)", title="2D mIoU (ScanNet rules)")
         axes[1].set(xlabel="simulator strength", ylabel="consistency (%)", title="cross-view consistency")
+        if with_3d:
+            for m in CURVE_3D:
+                axes[2].plot(xs, [100 * curve[s][m]["miou3d_count"] for s in xs], marker="o", label=m)
+            axes[2].set(xlabel="simulator strength", ylabel="3D mIoU (%)", title="label fusion, observed GT vertices")
+            axes[2].legend()
         axes[0].legend()
         fig.tight_layout()
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)

@@ -2,9 +2,12 @@
 #   semrecon score dataset=tum dataset.root=... trajectory=/path/estimate.txt
 #   semrecon score mesh=/path/mesh.ply            (mesh assumed in the ground-truth frame unless
 #                                                  a trajectory is given to align it)
+#   semrecon score labels=/run/labels.txt mesh=/run/semantic_mesh.ply trajectory=/run/trajectory.txt
+#                                                 (per-vertex NYU40 labels, ScanNet rules, per_class.csv)
 defaults:
   - dataset: synthetic
   - scoring: default
+  - fusion: default     # fusion.transfer_distance_m: the labels step's label transfer distance
   - paths: default
   - runner: local
   - _self_
@@ -14,6 +17,7 @@ scoring:
 
 trajectory: null   # TUM text, Redwood .log or ScanNet pose/ folder
 mesh: null         # PLY / OBJ in world coordinates
+labels: null       # ScanNet benchmark .txt: one NYU40 id per vertex of `mesh`
 
 hydra:
   job:

@@ -1,4 +1,15 @@
-"""``semrecon score``: the scoring step applied to a trajectory and/or mesh another system wrote."""
+"""``semrecon score``: the scoring step applied to a trajectory, mesh and/or per-vertex labels
+another system wrote.
+
+Labels (``labels=<file>``, ScanNet benchmark format: one NYU40 id per vertex of ``mesh=``) are
+scored as the labels step scores label fusion (``tasks.label_fusion.score_on_ground_truth``):
+the mesh is brought into the ground truth's frame through ``trajectory=`` when given (else it is
+taken as already there), every ground-truth vertex takes the label of the nearest mesh vertex
+within ``fusion.transfer_distance_m`` (else unlabelled, an error), ScanNet rules; the run's
+``labels.txt`` with its ``semantic_mesh.ply`` and ``trajectory.txt`` gives back its
+``labelfusion_miou``. Outputs ``labels_miou`` / ``labels_macc`` (+ ``_reconstructed``) and
+``per_class.csv`` (the paper's Table II layout).
+"""
 
 from __future__ import annotations
 
@@ -27,9 +38,42 @@ def _read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(m.vertices), np.asarray(m.triangles)
 
 
+def _read_labels(path: str, num_vertices: int, mesh: str) -> np.ndarray:
+    from tasks.label_fusion import read_labels_txt
+
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"labels={path}: no such file")
+    try:
+        labels = read_labels_txt(path)
+    except ValueError as e:
+        raise ValueError(f"labels={path}: expected one integer NYU40 id per line ({e})") from e
+    if len(labels) != num_vertices:
+        raise ValueError(f"labels={path} has {len(labels)} lines but mesh={mesh} has {num_vertices} vertices")
+    return labels
+
+
+def score_labels(labels: np.ndarray, mesh_vertices: np.ndarray, est_poses: np.ndarray, fr, transfer_m: float, name: str,
+                 output_dir: str) -> dict:
+    """``labels_*`` metrics of per-vertex labels on the dataset's GT vertices; writes per_class.csv."""
+    from tasks.label_fusion import score_on_ground_truth
+    from tasks.tables import write_table2_csv
+
+    if "gt_vertex_labels" not in fr:
+        raise ValueError("labels=: the dataset has no labelled ground-truth mesh to score them on")
+    scored = score_on_ground_truth(mesh_vertices, labels, est_poses, fr["gt_poses"][:], fr["gt_vertices"][:],
+                                   fr["gt_vertex_labels"][:], transfer_m)
+    if scored is None:
+        raise ValueError("labels=: fewer than 3 frames have both poses, the mesh cannot be aligned")
+    os.makedirs(output_dir, exist_ok=True)
+    write_table2_csv(os.path.join(output_dir, "per_class.csv"), {name: scored.confusion})
+    return {**scored.metrics("labels_"), "labels_gt_vertices_reconstructed_share": scored.reconstructed_share}
+
+
 def score_external(cfg: DictConfig, output_dir: str) -> dict:
     if not cfg.trajectory and not cfg.mesh:
-        raise ValueError("semrecon score needs trajectory=<file> and/or mesh=<file>")
+        raise ValueError("semrecon score needs trajectory=<file> and/or mesh=<file> (and mesh= for labels=<file>)")
+    if cfg.labels and not cfg.mesh:
+        raise ValueError(f"labels={cfg.labels}: give mesh=<the PLY whose vertices the labels belong to>")
     ctx = SceneContext(ArtifactStore(cfg.paths.store), str(cfg.dataset.name), datasets.scene_id(cfg.dataset), cfg, bool(cfg.runner.progress))
     fr = ctx.store.open(run_step(GEOMETRY_STEPS[0], ctx, {}).ref)
     stamps, gt = fr["timestamps"][:], fr["gt_poses"][:]
@@ -39,6 +83,7 @@ def score_external(cfg: DictConfig, output_dir: str) -> dict:
     else:
         est = gt.copy()  # no trajectory: the mesh is taken as already in the ground-truth frame
     rec_v, rec_f = _read_mesh(cfg.mesh) if cfg.mesh else (np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    labels = _read_labels(str(cfg.labels), len(rec_v), str(cfg.mesh)) if cfg.labels else None  # fail before scoring
     has_gt_mesh = "gt_vertices" in fr and bool(cfg.mesh)
     arrays = scoring_task.SceneArrays(
         camera=read_camera(fr), timestamps=stamps, valid=fr["valid"][:], gt_poses=gt, est_poses=est,
@@ -49,7 +94,10 @@ def score_external(cfg: DictConfig, output_dir: str) -> dict:
     if not cfg.trajectory:
         for k in [k for k in metrics if k.startswith(("ate_", "rpe_", "trajectory_"))]:
             metrics.pop(k)  # est = gt here: a trajectory error of zero would mean nothing
-    metrics.update(dataset=ctx.dataset, scene=ctx.scene, trajectory=cfg.trajectory, mesh=cfg.mesh)
+    if cfg.labels:
+        metrics.update(score_labels(labels, rec_v, est, fr, float(cfg.fusion.transfer_distance_m),
+                                    os.path.basename(str(cfg.labels)), output_dir))
+    metrics.update(dataset=ctx.dataset, scene=ctx.scene, trajectory=cfg.trajectory, mesh=cfg.mesh, labels=cfg.labels)
     os.makedirs(output_dir, exist_ok=True)
     with open(os.path.join(output_dir, "metrics.json"), "w") as f:
         json.dump(metrics, f, indent=2)

@@ -18,9 +18,7 @@ from omegaconf import OmegaConf
 from flows.steps import SceneContext, Step, read_camera
 from flows.store import ArtifactWriter
 from tasks import geometric_segmentation as geoseg
-from tasks import label_fusion, mask_metrics, segmenter_sim, segmenters, semantic_map, semantic_metrics, semantic_objects
-from tasks.camera import transform
-from tasks.scoring import pose_alignment
+from tasks import label_fusion, mask_metrics, segmenter_sim, segmenters, semantic_map, semantic_objects
 from tasks.semantic_objects import PropagationParams
 from tasks.sequence import Frame
 
@@ -31,7 +29,7 @@ def _keyframe(fr: zarr.Group, i: int) -> Frame:
 
 def compute_segment(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
     fr, po = inputs["frames"], inputs["poses"]
-    if not fr.attrs["has_labels"]:
+    if ctx.cfg.segmenter.backend in segmenters.NEEDS_GROUND_TRUTH and not fr.attrs["has_labels"]:
         raise ValueError(f"segmenter={ctx.cfg.segmenter.backend}: {ctx.dataset}/{ctx.scene} has no 2D labels to build it from")
     params = OmegaConf.to_container(ctx.cfg.segmenter, resolve=True)
     seg = segmenters.make_segmenter(params.pop("backend"), **params)
@@ -132,32 +130,28 @@ def compute_labels(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artif
     w.put("confidence", fused.confidence)
     w.attrs["instances"] = label_fusion.instance_records(fused)
     metrics: dict = {"labelled_vertex_share": float((fused.labels > 0).mean()) if len(fused.labels) else 0.0}
-    gt_poses = fr["gt_poses"][:]
-    both = np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1) & np.all(np.isfinite(gt_poses.reshape(len(poses), -1)), axis=1)
-    if "gt_vertex_labels" in fr and both.sum() >= 3:
-        # The mesh lives in the tracker's frame: bring it into the ground truth's, as the score step does.
-        aligned = transform(pose_alignment(poses[both], gt_poses[both]), vertices.astype(np.float64))
-        gt_v, gt_l = fr["gt_vertices"][:], fr["gt_vertex_labels"][:]
-        near = label_fusion.nearest_vertex(aligned, gt_v, transfer_m)
-        pred = np.where(near >= 0, fused.labels[np.maximum(near, 0)], 0)
-        conf = semantic_metrics.confusion_matrix(gt_l, pred)  # ScanNet rules: unreconstructed = error
-        # A short sequence reconstructs part of the room: the same score on the reconstructed part.
-        conf_rec = semantic_metrics.confusion_matrix(gt_l[near >= 0], pred[near >= 0])
-        metrics.update(
-            labelfusion_miou=_number(semantic_metrics.miou(conf)),
-            labelfusion_macc=_number(semantic_metrics.macc(conf)),
-            labelfusion_miou_reconstructed=_number(semantic_metrics.miou(conf_rec)),
-            labelfusion_macc_reconstructed=_number(semantic_metrics.macc(conf_rec)),
-            gt_vertices_reconstructed_share=float((near >= 0).mean()),
-        )
-        w.put("gt_confusion", conf)
+    # The mesh lives in the tracker's frame: score_on_ground_truth aligns it as the score step does;
+    # a short sequence reconstructs part of the room, hence the *_reconstructed variants too.
+    scored = (label_fusion.score_on_ground_truth(vertices, fused.labels, poses, fr["gt_poses"][:], fr["gt_vertices"][:],
+                                                 fr["gt_vertex_labels"][:], transfer_m)
+              if "gt_vertex_labels" in fr else None)  # fmt: skip
+    if scored is not None:
+        metrics.update(scored.metrics("labelfusion_"), gt_vertices_reconstructed_share=scored.reconstructed_share)
+        w.put("gt_confusion", scored.confusion)
+        if "gt_vertex_instances" in fr:  # ScanNet instance-benchmark AP of the fused instances on the GT vertices
+            preds = mask_metrics.transferred_instances(scored.nearest, fused.instances, fused.instance_table)
+            ap = mask_metrics.instance_ap([(fr["gt_vertex_labels"][:], fr["gt_vertex_instances"][:], preds)])
+            metrics.update(mask_metrics.ap_metrics(ap, "labelfusion_"))
     w.attrs["metrics"] = metrics
 
 
 SEMANTIC_STEPS = (
-    Step("segment", f"{segmenters.VERSION}.{segmenter_sim.VERSION}", ("segmenter",), ("frames", "poses"), compute_segment),
+    Step("segment", lambda cfg: f"{segmenters.VERSION}.{segmenter_sim.VERSION}"  # + the model's weights digest
+         + segmenters.backend_version(OmegaConf.to_container(cfg.segmenter, resolve=True)),
+         ("segmenter",), ("frames", "poses"), compute_segment),  # fmt: skip
     Step("masks", f"{semantic_map.VERSION}.{semantic_objects.VERSION}.{geoseg.VERSION}", ("masks",),
          ("frames", "poses", "segment"), compute_masks),  # fmt: skip
     Step("mask_score", mask_metrics.VERSION, (), ("frames", "segment", "masks"), compute_mask_score),
-    Step("labels", label_fusion.VERSION, ("fusion",), ("frames", "poses", "tsdf", "masks"), compute_labels),
+    Step("labels", f"{label_fusion.VERSION}.{mask_metrics.VERSION}", ("fusion",), ("frames", "poses", "tsdf", "masks"),
+         compute_labels),  # fmt: skip
 )

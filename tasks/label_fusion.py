@@ -233,3 +233,57 @@ def transfer_to_vertices(source_vertices: np.ndarray, source_values: np.ndarray,
     out = np.zeros(len(idx), vals.dtype)
     out[idx >= 0] = vals[idx[idx >= 0]]
     return out
+
+
+# --------------------------------------------------------------------------- scoring on GT vertices
+@dataclass
+class GroundTruthScore:
+    """Confusions (ScanNet rules, ``tasks.semantic_metrics``) of a labelled reconstruction on the
+    ground-truth vertices: ``confusion`` counts every scored GT vertex (unreconstructed ones as
+    errors), ``confusion_reconstructed`` those with a reconstructed vertex within the transfer
+    distance; ``reconstructed_share`` is the share of GT vertices that have one."""
+
+    confusion: np.ndarray
+    confusion_reconstructed: np.ndarray
+    reconstructed_share: float
+    nearest: Optional[np.ndarray] = None  # per GT vertex, the reconstructed vertex it took its label from (-1 = none)
+
+    def metrics(self, prefix: str) -> dict:
+        """``{prefix}miou``, ``{prefix}macc`` and their ``_reconstructed`` variants (None = no
+        class to average)."""
+        from tasks import semantic_metrics as sm
+
+        def number(x):
+            return None if x is None or not np.isfinite(x) else float(x)
+
+        out = {}
+        for suffix, conf in (("", self.confusion), ("_reconstructed", self.confusion_reconstructed)):
+            out[f"{prefix}miou{suffix}"] = number(sm.miou(conf))
+            out[f"{prefix}macc{suffix}"] = number(sm.macc(conf))
+        return out
+
+
+def score_on_ground_truth(vertices: np.ndarray, labels: np.ndarray, est_poses: np.ndarray, gt_poses: np.ndarray,
+                          gt_vertices: np.ndarray, gt_labels: np.ndarray,
+                          transfer_distance_m: float) -> Optional[GroundTruthScore]:
+    """Score per-vertex NYU40 ``labels`` of a mesh built with ``est_poses`` on the ground-truth
+    mesh: the mesh is brought into the ground truth's frame by the trajectories (as the score step
+    does), each GT vertex takes the label of the nearest reconstructed vertex within
+    ``transfer_distance_m`` (else 0, an error under ScanNet rules). None when fewer than 3 frames
+    have both poses (no alignment)."""
+    from tasks import semantic_metrics as sm
+    from tasks.camera import transform
+    from tasks.scoring import pose_alignment
+
+    n = len(est_poses)
+    both = (np.all(np.isfinite(np.reshape(est_poses, (n, -1))), axis=1)
+            & np.all(np.isfinite(np.reshape(gt_poses, (n, -1))), axis=1))
+    if both.sum() < 3:
+        return None
+    aligned = transform(pose_alignment(est_poses[both], gt_poses[both]), np.asarray(vertices, np.float64))
+    labels, gt_labels = np.asarray(labels), np.asarray(gt_labels)
+    near = nearest_vertex(aligned, gt_vertices, transfer_distance_m)
+    pred = np.where(near >= 0, labels[np.maximum(near, 0)], 0) if len(labels) else np.zeros(len(near), np.int64)
+    hit = near >= 0
+    return GroundTruthScore(sm.confusion_matrix(gt_labels, pred), sm.confusion_matrix(gt_labels[hit], pred[hit]),
+                            float(hit.mean()) if len(hit) else 0.0, near)

@@ -21,12 +21,15 @@
   with IoU > threshold (in prediction order) as its true positive; further predictions over the
   threshold on the same ground truth are false positives with the lower score; a prediction
   matching nothing is a false positive unless more than the threshold's share of it lies on
-  ignored ground truth (same-class instances below the minimum size); AP is the script's
-  precision-recall integration. Reported: AP50, AP25 and AP (mean over 0.5:0.05:0.9), each
-  the mean over classes that have ground truth (a class with ground truth and no prediction
-  scores 0). Simplifications: no distance thresholds (the script's defaults are inf / -inf);
-  the script's ``void_intersection`` is ``np.in1d(gt_ids, VALID_CLASS_IDS)`` on ids encoded as
-  label * 1000 + instance, which selects no vertex, so it is omitted here.
+  ignored ground truth: void vertices (ground truth not of the 18 classes: wall, floor,
+  unannotated, any other id) plus same-class instances below the minimum size; AP is the
+  script's precision-recall integration. Reported: AP50, AP25 and AP (mean over 0.5:0.05:0.9),
+  each the mean over classes that have ground truth (a class without any is NaN whatever was
+  predicted; one with ground truth and no prediction scores 0). No distance thresholds (the script's defaults are
+  inf / -inf). The void mask is the current script's ``np.logical_not(np.in1d(gt_ids // 1000,
+  VALID_CLASS_IDS))``; an older revision had ``np.in1d(gt_ids, VALID_CLASS_IDS)``, which on ids
+  encoded label * 1000 + instance selects no vertex (predictions on walls were false positives).
+  ``labelfusion_ap`` scores the label-fusion instances carried onto the ground-truth vertices.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ import numpy as np
 from tasks.labels import SCANNET20_IDS
 from tasks.semantic_metrics import confusion_matrix, macc, miou, overall_accuracy, sum_confusions
 
-VERSION = "1"
+VERSION = "2"  # 2: void ground truth ignored in instance AP, as the current ScanNet script
 
 INSTANCE_CLASS_IDS = (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39)
 AP_OVERLAPS = tuple(np.round(np.append(np.arange(0.5, 0.95, 0.05), 0.25), 2))
@@ -212,11 +215,13 @@ def instance_ap(scenes: Sequence[tuple[np.ndarray, np.ndarray, Sequence[Predicte
     for gl, gi, preds in scenes:
         gl, gi = np.asarray(gl), np.asarray(gi)
         gts = [(g, c, m, int(m.sum())) for g, c, m in _gt_instances(gl, gi) if c in class_ids]
+        void = ~np.isin(gl, class_ids)
         ps = [(int(p.label), float(p.score), np.asarray(p.mask, bool)) for p in preds]
-        ps = [(c, s, m, int(m.sum())) for c, s, m in ps if c in class_ids and m.sum() >= min_region_size]
+        ps = [(c, s, m, int(m.sum()), int(np.count_nonzero(m & void))) for c, s, m in ps
+              if c in class_ids and m.sum() >= min_region_size]
         inter = {}  # (gt index, pred index) -> intersection, same class only
         for a, (_, gc, gm, _) in enumerate(gts):
-            for b, (pc, _, pm, _) in enumerate(ps):
+            for b, (pc, _, pm, _, _) in enumerate(ps):
                 if pc == gc:
                     k = int(np.count_nonzero(gm & pm))
                     if k:
@@ -256,7 +261,7 @@ def instance_ap(scenes: Sequence[tuple[np.ndarray, np.ndarray, Sequence[Predicte
                     hits = [(a, k) for (a, bb), k in inter.items() if bb == b]
                     if any(k / (gts[a][3] + ps[b][3] - k) > th for a, k in hits):
                         continue
-                    ignore = sum(k for a, k in hits if gts[a][3] < min_region_size)
+                    ignore = ps[b][4] + sum(k for a, k in hits if gts[a][3] < min_region_size)
                     if ignore / ps[b][3] <= th:
                         cur_true.append(0)
                         cur_score.append(ps[b][1])
@@ -277,3 +282,20 @@ def instance_ap(scenes: Sequence[tuple[np.ndarray, np.ndarray, Sequence[Predicte
 
     main = [t for t in overlaps if not np.isclose(t, 0.25)]
     return dict(ap=mean_at(main), ap50=mean_at([0.5]), ap25=mean_at([0.25]), per_class=per_class)
+
+
+def transferred_instances(nearest: np.ndarray, vertex_instances: np.ndarray, instances: dict) -> list[PredictedInstance]:
+    """Predicted instances of a labelled reconstruction carried onto the ground-truth vertices by
+    the label transfer: ``nearest`` (per GT vertex, the reconstructed vertex it takes its label
+    from, -1 = none), ``vertex_instances`` (per reconstructed vertex, 0 = none), ``instances``
+    {id: (NYU40 label, score, ...)} (``FusedLabels.instance_table``)."""
+    near = np.asarray(nearest, np.int64)
+    vi = np.asarray(vertex_instances)
+    on_gt = np.where(near >= 0, vi[np.maximum(near, 0)], 0) if len(vi) else np.zeros(len(near), np.int64)
+    return [PredictedInstance(on_gt == iid, int(rec[0]), float(rec[1])) for iid, rec in sorted(instances.items())]
+
+
+def ap_metrics(result: dict, prefix: str) -> dict:
+    """``{prefix}ap50``, ``{prefix}ap25``, ``{prefix}ap`` of an ``instance_ap`` result (None = no
+    class with ground truth)."""
+    return {f"{prefix}{k}": (None if not np.isfinite(result[k]) else float(result[k])) for k in ("ap50", "ap25", "ap")}

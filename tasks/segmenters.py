@@ -7,10 +7,12 @@ probability map (R_p). Backends (``SEGMENTERS``, ``make_segmenter``):
 * ``oracle`` -- the frame's ground-truth labels and instances (the paper's "Ours+" setting):
   every ground-truth instance with a label is one detection, probability 1;
 * ``simulated`` -- a seeded corruption of the oracle that reproduces the failures the consistent
-  masks are meant to fix (``tasks.segmenter_sim``; its default strength is fixed and versioned).
+  masks are meant to fix (``tasks.segmenter_sim``; its default strength is fixed and versioned);
+* ``model`` -- a YOLOv8/11-seg ONNX export run by onnxruntime on the CPU, weights from a path the
+  user gives, COCO classes mapped to NYU40 by a CSV (``tasks.segmenter_model``).
 
-Detection ids are numbered per frame by decreasing area, as a detector numbers its outputs: they
-carry no identity across frames. ``source_ids`` records, for the two ground-truth backends only,
+Detection ids are numbered per frame by decreasing area (``model``: by decreasing score, its
+detector's order): they carry no identity across frames. ``source_ids`` records, for the two ground-truth backends only,
 which ground-truth instance each detection came from (the simulator needs it to keep an object's
 failure persistent); downstream steps never read it, and :meth:`SegmentationResult.stripped`
 removes it.
@@ -157,20 +159,43 @@ class SimulatedSegmenter:
         return corrupt(oracle, depth, int(frame_index), self.params)
 
 
-SEGMENTERS: dict[str, Callable[..., object]] = {"oracle": OracleSegmenter, "simulated": SimulatedSegmenter}
+def _model_segmenter(params):
+    from tasks.segmenter_model import ModelSegmenter
+
+    return ModelSegmenter(params)
+
+
+SEGMENTERS: dict[str, Callable[..., object]] = {"oracle": OracleSegmenter, "simulated": SimulatedSegmenter,
+                                                "model": _model_segmenter}
+NEEDS_GROUND_TRUTH = ("oracle", "simulated")  # backends built from the frames' 2D labels
 
 
 def make_segmenter(name: str, **params):
-    """A segmenter by backend name; ``params`` go to ``SimulatedParams`` for ``simulated``."""
+    """A segmenter by backend name; ``params`` go to ``SimulatedParams`` for ``simulated``,
+    ``tasks.segmenter_model.ModelParams`` for ``model``."""
     if name not in SEGMENTERS:
         raise ValueError(f"segmenter {name!r}: expected one of {sorted(SEGMENTERS)}")
     if name == "simulated":
         from tasks.segmenter_sim import SimulatedParams
 
         return SimulatedSegmenter(SimulatedParams(**params))
+    if name == "model":
+        from tasks.segmenter_model import ModelParams
+
+        return _model_segmenter(ModelParams(**params))
     if params:
         raise ValueError(f"segmenter {name!r} takes no parameters, got {sorted(params)}")
     return SEGMENTERS[name]()
+
+
+def backend_version(params: dict) -> str:
+    """What the segment step's cache key adds for a backend beyond its config: for ``model``, the
+    digest of the weights and class-map files (empty for the ground-truth backends)."""
+    if params.get("backend") != "model":
+        return ""
+    from tasks.segmenter_model import weights_version
+
+    return "." + weights_version(params.get("path"), params.get("class_map"))
 
 
 # --------------------------------------------------------------------------- R* = R_rgb . R_d

@@ -41,11 +41,11 @@ def test_oracle_equals_the_ground_truth(frames):
         assert np.all(np.diff(area) <= 0)  # numbered by decreasing area, as a detector would
 
 
-def test_registry_has_oracle_and_simulated_only():
-    assert sorted(SEGMENTERS) == ["oracle", "simulated"]
+def test_registry_has_the_oracle_simulated_and_model_backends():
+    assert sorted(SEGMENTERS) == ["model", "oracle", "simulated"]
     assert isinstance(make_segmenter("simulated", strength=0.2), SimulatedSegmenter)
-    with pytest.raises(ValueError, match="model"):
-        make_segmenter("model")
+    with pytest.raises(ValueError, match="nope"):
+        make_segmenter("nope")
 
 
 def test_segmenters_refuse_frames_without_ground_truth(seq):
