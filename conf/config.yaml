@@ -8,6 +8,7 @@ defaults:
   - segmenter: simulated
   - masks: default
   - fusion: default
+  - network: default
   - scoring: default
   - paths: default
   - runner: local
@@ -36,3 +37,6 @@ hydra:
   sweep:
     dir: ${paths.outputs}/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
     subdir: ${hydra:job.num}
+  callbacks:  # a multirun's members in one table + plots (sweep_results.csv, plots/, report.html)
+    sweep_results:
+      _target_: flows.sweep_results.SweepResults

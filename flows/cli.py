@@ -18,6 +18,8 @@ USAGE = """usage: semrecon COMMAND [OVERRIDES]
 commands:
   run     one scene: frames -> poses -> TSDF mesh -> scores (cached steps); --help lists the groups
   score   score an external trajectory and/or mesh against a dataset's ground truth
+  batch   every scene of a split (dataset.split, batch.scenes_file or batch.seeds): one table per batch
+  train   train the 2D-3D network on synthetic scenes built by the cached flow (conf/train.yaml)
 """
 
 
@@ -44,7 +46,25 @@ def score_app(cfg: DictConfig) -> None:
     print(f"outputs: {out}", flush=True)
 
 
-COMMANDS = {"run": run_app, "score": score_app}
+@hydra.main(version_base="1.3", config_path=_CONF, config_name="train")
+def train_app(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    from flows.train import run_training, summary_lines
+
+    for line in summary_lines(run_training(cfg, HydraConfig.get().runtime.output_dir)):
+        print(line, flush=True)
+
+
+@hydra.main(version_base="1.3", config_path=_CONF, config_name="batch")
+def batch_app(cfg: DictConfig) -> None:
+    from flows.batch import run_batch, summary_lines
+
+    for line in summary_lines(run_batch(cfg)):
+        print(line, flush=True)
+
+
+COMMANDS = {"run": run_app, "score": score_app, "train": train_app, "batch": batch_app}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -89,8 +89,11 @@ def write_run_outputs(
         os.path.join(output_dir, "trajectory.txt"),
         lambda tmp: write_tum_trajectory(tmp, fr["timestamps"][:], po["poses"][:]),
     )
-    if "labels" in refs:
-        _write_semantic_outputs(store.open(refs["labels"]), ts, output_dir)
+    if "labels" in refs:  # with the network run, its labels are the final output, label fusion's the baseline's
+        _write_semantic_outputs(store.open(refs["labels"]), ts, output_dir, "_labelfusion" if "decode" in refs else "")
+    if "decode" in refs:
+        _write_vertex_labels(store.open(refs["decode"])["vertex_labels"][:], ts, output_dir, "")
+    _write_per_class_table(store, refs, output_dir)
     metrics: dict[str, Any] = {
         "dataset": ctx.dataset,
         "scene": ctx.scene,
@@ -104,8 +107,9 @@ def write_run_outputs(
         "tsdf_integrated_frames": int(ts.attrs["num_integrated"]),
         "mesh_vertices": int(ts["vertices"].shape[0]),
         **dict(sc.attrs["metrics"]),
-        **(dict(store.open(refs["mask_score"]).attrs["metrics"]) if "mask_score" in refs else {"semantic_steps": "not run (no 2D labels or segmenter=none)"}),
+        **(dict(store.open(refs["mask_score"]).attrs["metrics"]) if "mask_score" in refs else {"semantic_steps": _semantic_not_scored(refs)}),
         **(dict(store.open(refs["labels"]).attrs["metrics"]) if "labels" in refs else {}),
+        **(dict(store.open(refs["net_score"]).attrs["metrics"]) if "net_score" in refs else {"network_steps": _network_not_run(ctx.cfg)}),
         "timings_s": {k: round(o.seconds, 3) for k, o in outcomes.items()},
         "fps": {"tracking": po.attrs["timings"].get("fps"), "tsdf": ts.attrs["timings"].get("fps")},
         "steps": {
@@ -119,17 +123,53 @@ def write_run_outputs(
         os.path.join(output_dir, "metrics.json"),
         lambda tmp: open(tmp, "w").write(json.dumps(metrics, indent=2, default=_json_default) + "\n"),
     )
+    if ctx.cfg.runner.get("report", True):  # report.html: tables and pictures of this run (flows/report.py)
+        from flows.report import write_run_report
+
+        write_run_report(store, refs, metrics, output_dir)
     return metrics
 
 
-def _write_semantic_outputs(lb, ts, output_dir: str) -> None:
-    """semantic_mesh.ply (NYU40 palette), labels.txt (ScanNet benchmark format), instances.json."""
+def _write_per_class_table(store, refs: Mapping[str, ArtifactRef], output_dir: str) -> None:
+    """per_class.csv (the paper's Table II layout): a row per method whose step stored a confusion
+    matrix on the ground-truth vertices (none without ground truth: no file)."""
+    from tasks.tables import write_table2_csv
+
+    rows = {}
+    for method, step in (("label fusion", "labels"), ("network", "net_score")):
+        g = store.open(refs[step]) if step in refs else None
+        if g is not None and "gt_confusion" in g:
+            rows[method] = g["gt_confusion"][:]
+    if rows:
+        _atomic_write(os.path.join(output_dir, "per_class.csv"), lambda tmp: write_table2_csv(tmp, rows))
+
+
+def _semantic_not_scored(refs: Mapping[str, ArtifactRef]) -> str:
+    if "masks" in refs:
+        return "2D scores not computed (the frames have no 2D labels)"
+    return "not run (no 2D labels for the oracle/simulated segmenter, or segmenter=none)"
+
+
+def _network_not_run(cfg) -> str:
+    if OmegaConf.select(cfg, "network.checkpoint") is None:
+        return "not run (network.checkpoint=null)"
+    return "not run (it needs the semantic steps' masks)"
+
+
+def _write_vertex_labels(labels: np.ndarray, ts, output_dir: str, suffix: str) -> None:
+    """semantic_mesh{suffix}.ply (NYU40 palette) and labels{suffix}.txt (ScanNet benchmark format)."""
     from tasks import label_fusion
 
-    labels = lb["vertex_labels"][:]
-    _atomic_write(os.path.join(output_dir, "semantic_mesh.ply"),
+    _atomic_write(os.path.join(output_dir, f"semantic_mesh{suffix}.ply"),
                   lambda tmp: label_fusion.write_semantic_mesh_ply(tmp, ts["vertices"][:], ts["faces"][:], labels))  # fmt: skip
-    _atomic_write(os.path.join(output_dir, "labels.txt"), lambda tmp: label_fusion.write_labels_txt(tmp, labels))
+    _atomic_write(os.path.join(output_dir, f"labels{suffix}.txt"), lambda tmp: label_fusion.write_labels_txt(tmp, labels))
+
+
+def _write_semantic_outputs(lb, ts, output_dir: str, suffix: str = "") -> None:
+    """Label fusion's semantic_mesh{suffix}.ply, labels{suffix}.txt and instances.json."""
+    from tasks import label_fusion
+
+    _write_vertex_labels(lb["vertex_labels"][:], ts, output_dir, suffix)
     _atomic_write(os.path.join(output_dir, "instances.json"),
                   lambda tmp: label_fusion.write_instances_json(tmp, list(lb.attrs["instances"])))  # fmt: skip
 

@@ -21,6 +21,7 @@ from flows import datasets, outputs
 from flows.semantic_steps import SEMANTIC_STEPS
 from flows.steps import GEOMETRY_STEPS, SceneContext, StepOutcome, run_step
 from flows.store import ArtifactRef, ArtifactStore
+from tasks import segmenters
 
 log = logging.getLogger("semrecon")
 
@@ -36,8 +37,26 @@ class RunResult:
     outcomes: dict[str, StepOutcome] = field(default_factory=dict)
 
 
+def _network_steps(cfg: DictConfig) -> tuple:
+    """The network's steps for this config (none without a checkpoint); torch is imported only then."""
+    if OmegaConf.select(cfg, "network.checkpoint") is None:
+        return ()
+    from flows import network_steps
+
+    return network_steps.network_steps(cfg)
+
+
+def _step(step_name: str, cfg: DictConfig):
+    """The step of that name; the network's depend on the checkpoint (no 2D stages for a 3D-only net)."""
+    if step_name in STEPS:
+        return STEPS[step_name]
+    from flows import network_steps
+
+    return network_steps.network_step(step_name, cfg)
+
+
 def _direct(step_name: str, ctx: SceneContext, upstream: dict[str, ArtifactRef]) -> StepOutcome:
-    return run_step(STEPS[step_name], ctx, upstream)
+    return run_step(_step(step_name, ctx.cfg), ctx, upstream)
 
 
 def reconstruct(cfg: DictConfig, output_dir: str, step_runner: StepRunner = _direct) -> RunResult:
@@ -50,15 +69,26 @@ def reconstruct(cfg: DictConfig, output_dir: str, step_runner: StepRunner = _dir
         cfg=cfg,
         progress=bool(cfg.runner.progress),
     )
+    net_steps = _network_steps(cfg)  # a missing checkpoint fails here, before any work
     outcomes: dict[str, StepOutcome] = {}
     refs: dict[str, ArtifactRef] = {}
     for step in GEOMETRY_STEPS:
         outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
         outcomes[step.name], refs[step.name] = outcome, outcome.ref
     # The 2D semantic steps need a segmenter; the oracle and simulated ones are built from the
-    # dataset's 2D labels, so without labels (or with segmenter=none) they are not run.
-    if cfg.segmenter.backend != "none" and ctx.store.open(refs["frames"]).attrs["has_labels"]:
+    # dataset's 2D labels, so without labels (or with segmenter=none) they are not run. The model
+    # segmenter needs none; only the 2D scores (mask_score) do.
+    has_labels = bool(ctx.store.open(refs["frames"]).attrs["has_labels"])
+    backend = str(cfg.segmenter.backend)
+    if backend != "none" and (has_labels or backend not in segmenters.NEEDS_GROUND_TRUTH):
         for step in SEMANTIC_STEPS:
+            if step.name == "mask_score" and not has_labels:
+                continue
+            outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
+            outcomes[step.name], refs[step.name] = outcome, outcome.ref
+    # The network reads the semantic steps' masks (and the GT labels for network.masks=oracle).
+    if "masks" in refs:
+        for step in net_steps:
             outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
             outcomes[step.name], refs[step.name] = outcome, outcome.ref
     metrics = outputs.write_run_outputs(ctx, refs, outcomes, output_dir, started=t0)
@@ -71,7 +101,7 @@ def _prefect_runner() -> StepRunner:
 
     @task(cache_policy=NO_CACHE, persist_result=False, log_prints=False)
     def step(step_name: str, ctx: SceneContext, upstream: dict[str, ArtifactRef]) -> StepOutcome:
-        return run_step(STEPS[step_name], ctx, upstream)
+        return run_step(_step(step_name, ctx.cfg), ctx, upstream)
 
     def runner(step_name: str, ctx: SceneContext, upstream: dict[str, ArtifactRef]) -> StepOutcome:
         return step.with_options(name=step_name, task_run_name=f"{ctx.scene}/{step_name}")(step_name, ctx, upstream)
@@ -105,6 +135,11 @@ def run_scene(cfg: DictConfig, output_dir: str) -> dict[str, Any]:
         container = OmegaConf.to_container(cfg, resolve=True)
         flow = reconstruct_scene_flow()
         _quiet_prefect()
+        if cfg.runner.get("prefect_api_url"):  # a standing server; else Prefect's ephemeral one
+            from flows.prefect_api import prefect_api
+
+            with prefect_api(cfg.runner.prefect_api_url):
+                return flow(container, output_dir)
         return flow(container, output_dir)
     if cfg.runner.orchestrator != "none":
         raise ValueError(f"runner.orchestrator must be 'prefect' or 'none', got {cfg.runner.orchestrator!r}")
@@ -113,12 +148,13 @@ def run_scene(cfg: DictConfig, output_dir: str) -> dict[str, Any]:
 
 def summary_lines(metrics: dict[str, Any], output_dir: str) -> list[str]:
     keys = ("num_frames", "num_keyframes", "tracking_lost_frames", "ate_rmse_m", "ate_vs_reference_rmse_m",
-            "recon_accuracy_m", "recon_completeness_m", "recon_fscore")  # fmt: skip
+            "recon_accuracy_m", "recon_completeness_m", "recon_fscore", "miou", "macc", "labelfusion_miou")  # fmt: skip
     shown = {k: metrics[k] for k in keys if metrics.get(k) is not None}
     steps = ", ".join(f"{k}={'cached' if v['cached'] else 'computed'}" for k, v in metrics["steps"].items())
     fps = ", ".join(f"{k}={v:.1f}" for k, v in metrics.get("fps", {}).items() if v)
     return [
         "metrics: " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in shown.items()}),
+        *([f"network: {metrics['network_steps']}"] if "network_steps" in metrics else []),
         f"steps: {steps}" + (f"; fps: {fps}" if fps else ""),
         f"outputs: {output_dir}",
     ]

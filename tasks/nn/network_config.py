@@ -7,6 +7,7 @@
   voxels, MinkUNet34C 3D branch, 20 ScanNet classes;
 * ``mid``: a CPU-sized middle (ResNet-18 at half width, MinkUNet14-like at half width);
 * ``tiny``: for tests and CPU training on a 2-core machine (48x64 images, 10 cm voxels);
+* ``small``: tiny's widths at 5 cm voxels and 120x160 images (``checkpoints/synthetic_small.pt``);
 * a ``-3d`` suffix (``paper-3d``, ...) gives the same network's 3D branch alone (MinkUNet, no
   SP-Block), the ablation baseline.
 
@@ -121,11 +122,14 @@ NETWORK_PRESETS: dict[str, NetworkConfig] = {
                      0.05, (240, 320)),
     "mid": _preset("mid", "mid", 32, (128, 64, 48, 32), (64, 48, 48, 32), 0.05, (240, 320)),
     "tiny": _preset("tiny", "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.1, (48, 64)),
+    # the shipped CPU checkpoint: tiny's widths at the paper's 5 cm voxels and 120x160 images
+    # (the demo's 640x480 over 4 per side; tiny's 48x64 is over 10)
+    "small": _preset("small", "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.05, (120, 160)),
 }
 
 
 def network_config(name: str, **overrides) -> NetworkConfig:
-    """A preset by name (``paper``, ``mid``, ``tiny``; ``-3d`` suffix: 3D branch only), fields
+    """A preset by name (``paper``, ``mid``, ``tiny``, ``small``; ``-3d`` suffix: 3D branch only), fields
     overridden by keyword (e.g. ``minkunet=minkunet_config("minkunet18a")``)."""
     key = name.lower()
     three_d = key.endswith("-3d")

@@ -1,0 +1,51 @@
+# semrecon train: SemanticReconNet on synthetic scenes reconstructed by the cached flow.
+# The scene groups are `semrecon run`'s (conf/config.yaml) with ground-truth poses (targets come
+# from the ground-truth mesh) and the oracle segmenter (the paper trains on ground-truth 2D labels).
+defaults:
+  - config
+  - override tracker: groundtruth
+  - override keyframes: every_n
+  - override segmenter: oracle
+  - _self_
+
+dataset:             # training scenes: half the demo's resolution, fewer frames (CPU budget)
+  num_frames: 100
+  width: 320
+  height: 240
+
+runner:
+  orchestrator: none
+  progress: false
+
+train:
+  scenes: [1000, 1001]       # synthetic seeds (the demo scene is seed 0)
+  val_scenes: [2000]
+  network: small             # preset of tasks/nn/network_config.py (a -3d suffix: 3D branch only)
+  epochs: 10
+  lr: 0.01                   # SGD, as the paper
+  momentum: 0.9
+  weight_decay: 0.0001
+  batch_scenes: 1            # scenes per iteration
+  num_views: 5               # random keyframes per scene per iteration (spread ones at evaluation)
+  seed: 0
+  target_distance_m: 0.05    # a mesh vertex takes the label of the nearest GT vertex this near
+  checkpoint_dir: ${paths.outputs}/train/${train.network}-seed${train.seed}  # resume state, metrics.csv
+  checkpoint_every: 20       # iterations between mid-epoch checkpoints (0: epoch ends only)
+  resume: true               # continue from checkpoint_dir/last.pt when it is there
+  export: ${train.checkpoint_dir}/model.pt  # the model (tasks/nn/checkpoints.py format)
+  progress: true
+
+hydra:
+  run:
+    dir: ${paths.outputs}/train_runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
+  help:
+    header: |
+      semrecon train [OVERRIDES]: SemanticReconNet (MinkUNet + SP-Block) trained on synthetic scenes
+      that the cached flow reconstructs (ground-truth poses, ground-truth 2D labels as views).
+      The scene groups are those of `semrecon run`; the training options are under train.*.
+    footer: |
+      Examples:
+        semrecon train                                   # 2 scenes, the small preset, 10 epochs
+        semrecon train 'train.scenes=[1000,1001,1002]' 'train.val_scenes=[2000]' train.epochs=60
+        semrecon train train.network=small-3d            # the 3D branch alone (ablation baseline)
+      A rerun reuses the scenes (store) and resumes train.checkpoint_dir/last.pt (train.resume).

@@ -1,0 +1,137 @@
+"""``semrecon train``: training scenes through the cached flow, then ``tasks.nn.training.train``.
+
+Each scene (a synthetic seed) is reconstructed by ``flows.reconstruct.reconstruct`` with the
+config's groups (``conf/train.yaml``: ground-truth poses, oracle segmenter), so its frames, poses
+and TSDF mesh are cached in the store and a second ``semrecon train`` reads them back instead of
+rendering and fusing again. A scene's sample is then read from the artifacts: the TSDF mesh's
+vertices and colours voxelised (``voxelize_points``, origin 0 = the SP-Block's), targets from the
+ground-truth vertex labels (nearest ground-truth vertex within ``train.target_distance_m``), and
+per keyframe the frames' ground-truth label maps with probability 1 (the paper trains on
+ground-truth 2D labels), depth and poses.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from flows import config as _config  # noqa: F401  (registers the resolvers)
+from flows import datasets
+from flows.reconstruct import reconstruct
+from flows.steps import read_camera
+from flows.store import ArtifactStore
+from tasks.nn.network_config import NetworkConfig, network_config
+from tasks.nn.scene_inputs import point_targets, voxel_targets, voxelize_points
+from tasks.nn.training import Keyframes, SceneSample, TrainParams, TrainResult, train
+
+log = logging.getLogger("semrecon")
+
+
+def scene_config(cfg: DictConfig, seed: int) -> DictConfig:
+    """``cfg`` with the synthetic scene of ``seed``."""
+    scene = cfg.copy()
+    with open_dict(scene):
+        scene.dataset.seed = int(seed)
+    return scene
+
+
+def sample_from_artifacts(name: str, frames, poses, tsdf, network: NetworkConfig,
+                          target_distance_m: float) -> SceneSample:
+    """A scene's ``SceneSample`` from its frames / poses / tsdf artifact groups."""
+    if "gt_vertex_labels" not in frames:
+        raise ValueError(f"{name}: training needs ground-truth vertex labels")
+    vertices = tsdf["vertices"][:]
+    colors = tsdf["colors"][:]
+    normals = tsdf["normals"][:] if network.minkunet.in_channels == 6 else None
+    vox = voxelize_points(vertices, colors, network.sp_block.voxel_size, normals=normals,
+                          origin=network.sp_block.origin)
+    targets = voxel_targets(vox, point_targets(vertices, frames["gt_vertices"][:],
+                                               frames["gt_vertex_labels"][:], target_distance_m))
+    keys = [int(i) for i in poses["keyframes"][:]]
+    labels = np.stack([frames["labels"][i] for i in keys]).astype(np.int64)
+    keyframes = Keyframes(labels=labels, probabilities=(labels > 0).astype(np.float32),
+                          poses=np.stack([poses["poses"][i] for i in keys]),
+                          camera=read_camera(frames),
+                          depth=np.stack([frames["depth"][i] for i in keys]))
+    return SceneSample(name, vox, targets, keyframes)
+
+
+def build_samples(cfg: DictConfig, seeds, network: NetworkConfig, output_dir: str
+                  ) -> list[SceneSample]:
+    """Reconstruct (or reuse) the scene of each seed and read its sample."""
+    if cfg.tracker.method != "groundtruth":
+        # targets come from the ground-truth mesh: the reconstruction must be in its frame
+        raise ValueError("training scenes need tracker=groundtruth (the mesh in the ground truth's frame)")
+    store = ArtifactStore(cfg.paths.store)
+    samples = []
+    for seed in seeds:
+        scene = scene_config(cfg, seed)
+        t0 = time.perf_counter()
+        run = reconstruct(scene, os.path.join(output_dir, "scenes", f"seed{int(seed)}"))
+        groups = {k: store.open(run.outcomes[k].ref) for k in ("frames", "poses", "tsdf")}
+        s = sample_from_artifacts(f"{scene.dataset.name}/{datasets.scene_id(scene.dataset)}", **groups,
+                                  network=network, target_distance_m=float(cfg.train.target_distance_m))
+        log.info("[train] scene seed %s: %d voxels, %d keyframes (%.1f s)", seed, len(s.voxels),
+                 len(s.keyframes), time.perf_counter() - t0)
+        samples.append(s)
+    return samples
+
+
+def train_params(t: DictConfig) -> TrainParams:
+    return TrainParams(epochs=int(t.epochs), lr=float(t.lr), momentum=float(t.momentum),
+                       weight_decay=float(t.weight_decay), num_views=int(t.num_views),
+                       batch_scenes=int(t.batch_scenes), seed=int(t.seed),
+                       checkpoint_every=int(t.checkpoint_every), progress=bool(t.progress))
+
+
+@dataclass
+class TrainingRun:
+    result: TrainResult
+    model_path: str
+    metrics_path: str
+    build_seconds: float
+
+
+def run_training(cfg: DictConfig, output_dir: str) -> TrainingRun:
+    """The whole of ``semrecon train``: scenes, training (resumed when ``train.resume``), and the
+    model checkpoint (``tasks.nn.checkpoints`` format) at ``train.export``."""
+    from tasks.nn.checkpoints import save_checkpoint
+
+    t = cfg.train
+    network = network_config(str(t.network))
+    t0 = time.perf_counter()
+    train_set = build_samples(cfg, list(t.scenes), network, output_dir)
+    val_set = build_samples(cfg, list(t.val_scenes), network, output_dir)
+    build_seconds = time.perf_counter() - t0
+    result = train(network, train_set, val_set, train_params(t), str(t.checkpoint_dir),
+                   resume=bool(t.resume))
+    last = result.metrics.iloc[-1].to_dict() if len(result.metrics) else {}
+    extra = {"train": OmegaConf.to_container(t, resolve=True),
+             "scene": {k: OmegaConf.to_container(cfg[k], resolve=True)
+                       for k in ("dataset", "tracker", "keyframes", "tsdf")},
+             "metrics": [{k: float(v) for k, v in row.items()}
+                         for row in result.metrics.to_dict("records")],
+             "final": {k: float(v) for k, v in last.items()}}
+    model_path = str(save_checkpoint(str(t.export), result.model, network, extra))
+    return TrainingRun(result, model_path, os.path.join(str(t.checkpoint_dir), "metrics.csv"),
+                       build_seconds)
+
+
+def summary_lines(run: TrainingRun) -> list[str]:
+    m = run.result.metrics
+    last = m.iloc[-1] if len(m) else None
+    resumed = run.result.resumed_from
+    lines = [f"scenes: built or read in {run.build_seconds:.1f} s; training {run.result.seconds:.1f} s"
+             + (f" (resumed from the checkpoint after {resumed[0]} epochs and {resumed[1]} iterations)"
+               if resumed else "")]
+    if last is not None:
+        lines.append(f"final epoch {int(last['epoch'])}: train loss {last['train_loss']:.4f}, "
+                     f"val mIoU {last['val_miou']:.4f}, val mAcc {last['val_macc']:.4f}")
+    lines += [f"checkpoint: {run.model_path}", f"metrics: {run.metrics_path}",
+              f"resume state: {run.result.state_path}"]
+    return lines
