@@ -1,0 +1,361 @@
+"""``semrecon batch``: ``reconstruct`` mapped over the scenes of a split, one row per scene in a table.
+
+* Scenes: ``batch.scenes_file`` (one name per line), else ``dataset.split`` through the dataset's
+  reader (``tasks.io.list_scenes``), else for the synthetic dataset ``batch.seeds`` / ``num_scenes``.
+* Runner: ``batch.runner`` = sequential | threads | processes | dask; under Prefect these are its
+  task runners (dask = prefect-dask's ``DaskTaskRunner``: a LocalCluster of ``batch.workers``
+  single-threaded worker processes, or the cluster at ``batch.dask_address``). Each scene is one
+  task that runs the ``reconstruct_scene`` flow as a subflow, so the UI shows one flow run per scene
+  (``batch.scene_subflow=false``: the task calls the steps directly, the UI shows the scene tasks
+  only, and the per-scene flow run and per-step task runs are not paid for).
+* ``batch.json`` holds the orchestration phases (API and runner start-up, dispatch, subflow
+  enter/exit, per-step tasks, result collection, shutdown), summed over scenes, and per scene.
+* A scene that fails is a row with ``status=failed`` and its error; the others go on.
+* The batch folder is fixed by the shared config (``<dataset>-<hash>``), so the same command finds
+  it again: a scene whose ``metrics.json`` there was written with the same config, and whose
+  artifacts are all still complete in the store, is read back; every other scene is run, and the
+  store recomputes only its missing steps.
+* Tables: ``scenes.csv|parquet`` (status, metrics, per-step seconds and cached flags) and
+  ``aggregate.csv|parquet``: the mean of each metric over the finished scenes and the split-level
+  mIoU / mAcc from the summed confusion matrices (the ScanNet benchmark pools points over the split;
+  the mean of per-scene mIoUs is a different, noisier number): ``flows.batch_table``.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+from flows import config as _config  # noqa: F401  (registers the resolvers)
+from flows import datasets
+from flows.batch_table import aggregate_rows, scene_row, summary_lines, write_tables  # noqa: F401 (summary_lines: the CLI)
+from flows.store import ArtifactStore
+
+log = logging.getLogger("semrecon")
+
+RUNNERS = ("sequential", "threads", "processes", "dask")
+
+
+
+@dataclass(frozen=True)
+class SceneJob:
+    scene: str
+    cfg: dict  # the resolved config of `semrecon run` for this scene (no `batch` key)
+    output_dir: str
+
+
+@dataclass
+class BatchResult:
+    folder: str
+    rows: list[dict]
+    aggregate: dict[str, dict]
+    wall_s: float
+    startup_s: float = 0.0  # Prefect API + task runner (Dask cluster) start, before the first scene
+    extra: dict = field(default_factory=dict)
+
+
+# -- scenes ---------------------------------------------------------------------------------------
+def scene_names(cfg: DictConfig) -> list[str]:
+    """The batch's scenes, in order (synthetic: seeds as ``room%04d`` names are derived later)."""
+    b, d = cfg.batch, cfg.dataset
+    if b.get("scenes_file"):
+        lines = open(str(b.scenes_file)).read().splitlines()
+        return [ln.split("#")[0].strip() for ln in lines if ln.split("#")[0].strip()]
+    if d.name == "synthetic":
+        seeds = list(b.seeds) if b.get("seeds") is not None else list(range(int(b.num_scenes)))
+        return [str(int(s)) for s in seeds]
+    from tasks.io import list_scenes
+
+    if not d.get("root"):
+        raise ValueError(f"semrecon batch dataset={d.name}: set dataset.root (and dataset.split or batch.scenes_file)")
+    return list_scenes(str(d.name), str(d.root), d.get("split"))
+
+
+def batch_folder(cfg: DictConfig) -> str:
+    """``<paths.outputs>/batch/<batch.name or dataset-hash>``: the same command, the same folder."""
+    if cfg.batch.get("name"):
+        return os.path.join(str(cfg.paths.outputs), "batch", str(cfg.batch.name))
+    shared = OmegaConf.to_container(cfg, resolve=True)
+    for k in ("batch", "runner"):
+        shared.pop(k, None)
+    shared["paths"].pop("outputs", None)
+    for k in ("seed", "scene", "split"):
+        shared["dataset"].pop(k, None)
+    digest = hashlib.sha256(json.dumps(shared, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    return os.path.join(str(cfg.paths.outputs), "batch", f"{cfg.dataset.name}-{digest}")
+
+
+def scene_jobs(cfg: DictConfig, folder: str) -> list[SceneJob]:
+    base = OmegaConf.to_container(cfg, resolve=True)
+    base.pop("batch", None)
+    overrides = OmegaConf.to_container(cfg.batch.scene_overrides, resolve=True) if cfg.batch.get("scene_overrides") else {}
+    jobs = []
+    for name in scene_names(cfg):
+        scene_cfg = copy.deepcopy(base)
+        if cfg.dataset.name == "synthetic" and not cfg.batch.get("scenes_file"):
+            scene_cfg["dataset"]["seed"] = int(name)
+        else:
+            scene_cfg["dataset"]["scene"] = name
+        scene = datasets.scene_id(OmegaConf.create(scene_cfg["dataset"]))
+        extra = overrides.get(scene) or []
+        if extra:
+            scene_cfg = OmegaConf.to_container(OmegaConf.merge(scene_cfg, OmegaConf.from_dotlist(list(extra))), resolve=True)
+        jobs.append(SceneJob(scene, scene_cfg, os.path.join(folder, "scenes", scene)))
+    if len({j.scene for j in jobs}) != len(jobs):
+        raise ValueError(f"batch: scene names repeat: {[j.scene for j in jobs]}")
+    return jobs
+
+
+# -- one scene --------------------------------------------------------------------------------------
+def read_back(job: SceneJob) -> dict | None:
+    """The scene's metrics.json if it was written with this config and every artifact it names is
+    still complete in the store (the store stays the source of truth), else None."""
+    path = os.path.join(job.output_dir, "metrics.json")
+    if not os.path.isfile(path):
+        return None
+    try:
+        metrics = json.load(open(path))
+    except (OSError, json.JSONDecodeError):
+        return None
+    if _comparable(metrics.get("provenance", {}).get("config", {})) != _comparable(job.cfg):
+        return None
+    store = ArtifactStore(job.cfg["paths"]["store"])
+    for step, s in metrics.get("steps", {}).items():
+        if store.lookup(metrics["dataset"], metrics["scene"], step, s["key"]) is None:
+            return None
+    return metrics
+
+
+def _comparable(cfg: dict) -> str:
+    cfg = {k: v for k, v in cfg.items() if k != "runner"}  # progress bars, API URL: not the result
+    return json.dumps(cfg, sort_keys=True, default=str)
+
+
+def run_scene_job(job: SceneJob, orchestrated: bool, submitted: float | None = None) -> dict:
+    """One scene, in whatever process or thread the runner put it: the Prefect subflow (``orchestrated``),
+    or plain calls. Returns its metrics plus ``_phases``: wall-clock stamps and seconds of the
+    orchestration around the scene's own work (``flows.batch.phase_summary`` sums them)."""
+    from flows.reconstruct import reconstruct
+
+    phases = {"submitted": submitted, "task_in": time.time(), "worker": f"{os.getpid()}/{threading.get_ident()}"}
+    os.makedirs(job.output_dir, exist_ok=True)
+    if orchestrated:
+        metrics = dict(_timed_scene_flow(phases)(job.cfg, job.output_dir))
+    else:
+        metrics = dict(reconstruct(OmegaConf.create(job.cfg), job.output_dir).metrics)
+    phases["task_out"] = time.time()
+    metrics["_phases"] = phases
+    return metrics
+
+
+def _timed_scene_flow(phases: dict):
+    """``flows.reconstruct.reconstruct_scene_flow``'s flow (same name, same step tasks), timed: the
+    seconds from calling the flow to its body (flow run created, engine started), the step tasks'
+    own cost (each task call minus its step's seconds) and from the body's end to the call's return."""
+    from prefect import flow
+
+    from flows.reconstruct import _prefect_runner, reconstruct
+
+    step_task = _prefect_runner()
+    phases["step_tasks_s"], phases["step_tasks"] = 0.0, 0
+
+    def timed_runner(step_name, ctx, upstream):
+        t = time.perf_counter()
+        outcome = step_task(step_name, ctx, upstream)
+        phases["step_tasks_s"] += time.perf_counter() - t - outcome.seconds
+        phases["step_tasks"] += 1
+        return outcome
+
+    @flow(name="reconstruct_scene", persist_result=False, log_prints=False, validate_parameters=False)
+    def reconstruct_scene(cfg: dict, output_dir: str) -> dict:
+        phases["flow_enter_s"] = time.perf_counter() - called
+        metrics = reconstruct(OmegaConf.create(cfg), output_dir, timed_runner).metrics
+        phases["body_out"] = time.perf_counter()
+        return metrics
+
+    def call(cfg: dict, output_dir: str) -> dict:
+        nonlocal called
+        called = time.perf_counter()
+        metrics = reconstruct_scene(cfg, output_dir)
+        phases["flow_exit_s"] = time.perf_counter() - phases.pop("body_out")
+        return metrics
+
+    called = 0.0
+    return call
+
+
+def phase_summary(phases: dict[str, dict]) -> dict[str, float]:
+    """Seconds summed over scenes: ``dispatch`` (from the later of the scene's submission and its
+    worker's previous scene's end, to the scene's task body starting: Dask scheduling, Prefect's task
+    engine, shipping the job), ``flow_enter`` / ``flow_exit`` (the per-scene subflow), ``step_tasks``
+    (the per-step Prefect tasks), ``collect`` (from the task body's end to the driver holding the
+    result: Prefect's task end, the result transfer, the driver loop)."""
+    out = {"dispatch_s": 0.0, "flow_enter_s": 0.0, "step_tasks_s": 0.0, "flow_exit_s": 0.0, "collect_s": 0.0}
+    free: dict[int, float] = {}
+    for p in sorted(phases.values(), key=lambda p: p["task_in"]):
+        if p.get("submitted") is not None:
+            out["dispatch_s"] += p["task_in"] - max(p["submitted"], free.get(p["worker"], 0.0))
+        free[p["worker"]] = p["task_out"]
+        for k in ("flow_enter_s", "step_tasks_s", "flow_exit_s"):
+            out[k] += p.get(k, 0.0)
+        if p.get("received") is not None:
+            out["collect_s"] += p["received"] - p["task_out"]
+    return {k: round(v, 3) for k, v in out.items()}
+
+
+# -- the batch ------------------------------------------------------------------------------------
+def run_batch(cfg: DictConfig) -> BatchResult:
+    """Run (or read back) every scene, then write the tables. Returns the rows and the aggregate."""
+    t0 = time.perf_counter()
+    if cfg.batch.runner not in RUNNERS:
+        raise ValueError(f"batch.runner must be one of {RUNNERS}, got {cfg.batch.runner!r}")
+    folder = batch_folder(cfg)
+    jobs = scene_jobs(cfg, folder)
+    os.makedirs(folder, exist_ok=True)
+    done = {j.scene: m for j in jobs if (m := read_back(j)) is not None}
+    todo = [j for j in jobs if j.scene not in done]
+    log.info("batch %s: %d scenes, %d read back, %d to run (%s, %d workers)", folder, len(jobs), len(done), len(todo),
+             cfg.batch.runner, int(cfg.batch.workers))  # fmt: skip
+    startup = 0.0
+    extra: dict = {}
+    outcomes: dict[str, tuple[dict | None, str | None]] = {}
+    if todo:
+        if cfg.runner.orchestrator == "prefect":
+            outcomes, startup, extra = _run_with_prefect(cfg, todo)
+        elif cfg.runner.orchestrator == "none":
+            outcomes = _run_with_executor(cfg, todo)
+        else:
+            raise ValueError(f"runner.orchestrator must be 'prefect' or 'none', got {cfg.runner.orchestrator!r}")
+    rows = []
+    for j in jobs:
+        if j.scene in done:
+            rows.append(scene_row(j, done[j.scene], None, read_back=True))
+        else:
+            rows.append(scene_row(j, *outcomes[j.scene], read_back=False))
+    aggregate = aggregate_rows(rows)
+    t_tables = time.perf_counter()
+    result = BatchResult(folder, rows, aggregate, t_tables - t0, startup, extra)
+    write_tables(result)
+    result.extra["tables_s"] = time.perf_counter() - t_tables  # CSV, Parquet, plots and report.html
+    result.wall_s = time.perf_counter() - t0
+    return result
+
+
+def _progress(cfg: DictConfig, total: int):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="scenes", unit="scene", disable=not cfg.runner.progress)
+
+
+def _record(outcomes: dict, job: SceneJob, get: Callable[[], dict], bar, phases: dict | None = None) -> None:
+    try:
+        metrics = dict(get())
+        p = metrics.pop("_phases", None)
+        if p is not None and phases is not None:
+            phases[job.scene] = {**p, "received": time.time()}
+        outcomes[job.scene] = (metrics, None)
+        steps = ", ".join(k for k, v in metrics["steps"].items() if not v["cached"]) or "nothing"
+        log.info("[%s] scene done in %.1f s (computed: %s)", job.scene, metrics["wall_seconds"], steps)
+    except Exception as e:  # a scene's failure is its row, not the batch's end
+        outcomes[job.scene] = (None, f"{type(e).__name__}: {e}")
+        log.warning("[%s] scene failed: %s: %s", job.scene, type(e).__name__, e)
+    bar.update(1)
+
+
+def _run_with_executor(cfg: DictConfig, todo: list[SceneJob]) -> dict:
+    """runner.orchestrator=none: the same scenes through concurrent.futures (no Prefect)."""
+    import concurrent.futures as cf
+    import multiprocessing
+
+    kind, workers = cfg.batch.runner, int(cfg.batch.workers)
+    if kind == "dask":
+        raise ValueError("batch.runner=dask goes through Prefect (prefect-dask): use runner.orchestrator=prefect")
+    outcomes: dict = {}
+    with _progress(cfg, len(todo)) as bar:
+        if kind == "sequential":
+            for j in todo:
+                _record(outcomes, j, lambda j=j: run_scene_job(j, False), bar)
+            return outcomes
+        pool = (cf.ThreadPoolExecutor(workers) if kind == "threads"
+                else cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")))  # fmt: skip
+        with pool:
+            futures = {pool.submit(run_scene_job, j, False): j for j in todo}
+            for f in cf.as_completed(futures):
+                _record(outcomes, futures[f], f.result, bar)
+    return outcomes
+
+
+def task_runner(batch_cfg: DictConfig):
+    """The Prefect task runner ``batch.runner`` names."""
+    from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
+
+    kind, workers = batch_cfg.runner, int(batch_cfg.workers)
+    if kind == "sequential":
+        return ThreadPoolTaskRunner(max_workers=1)
+    if kind == "threads":
+        return ThreadPoolTaskRunner(max_workers=workers)
+    if kind == "processes":
+        return ProcessPoolTaskRunner(max_workers=workers)
+    from prefect_dask import DaskTaskRunner
+
+    if batch_cfg.get("dask_address"):
+        return DaskTaskRunner(address=str(batch_cfg.dask_address))
+    # One thread per worker process: the steps are CPU-bound and hold the GIL between numpy calls.
+    # Workers stay daemonic processes (no child processes of their own): a scene runs in the worker.
+    # They import the step stack when they start (start-up, paid once), not in their first scene.
+    kwargs = {"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": ":0",
+              "preload": ["flows.reconstruct", "tasks.icp_tracker", "prefect.flow_engine", "prefect.task_engine"]}
+    return DaskTaskRunner(cluster_class="distributed.LocalCluster", cluster_kwargs=kwargs)
+
+
+def _run_with_prefect(cfg: DictConfig, todo: list[SceneJob]) -> tuple[dict, float, dict]:
+    from prefect import flow, task
+    from prefect.cache_policies import NO_CACHE
+    from prefect.futures import as_completed
+
+    from flows.prefect_api import prefect_api
+    from flows.reconstruct import _quiet_prefect
+
+    t0 = time.perf_counter()
+    # batch.scene_subflow=false: each scene task calls the steps directly (no flow run per scene, no
+    # task run per step): what the Prefect UI then shows is the batch flow and one task per scene.
+    subflow = bool(cfg.batch.get("scene_subflow", True))
+    scene_task = task(run_scene_job, name="scene", cache_policy=NO_CACHE, persist_result=False, retries=0)
+    started: dict[str, float] = {}
+    phases: dict[str, dict] = {}
+
+    @flow(name="reconstruct_batch", task_runner=task_runner(cfg.batch), persist_result=False, validate_parameters=False)
+    def reconstruct_batch(jobs: list[SceneJob]) -> dict:
+        started["t"] = time.perf_counter()  # the API is up and the task runner (Dask cluster) started
+        futures = {scene_task.with_options(task_run_name=f"scene/{j.scene}").submit(j, subflow, time.time()): j for j in jobs}
+        started["submitted"] = time.perf_counter()
+        outcomes: dict = {}
+        with _progress(cfg, len(jobs)) as bar:
+            for f in as_completed(list(futures)):
+                _record(outcomes, futures[f], f.result, bar, phases)
+        started["collected"] = time.perf_counter()
+        return outcomes
+
+    _quiet_prefect()
+    for name in ("distributed", "prefect_dask"):  # Dask's start/stop lines at INFO drown the scene lines
+        logging.getLogger(name).setLevel(logging.WARNING)
+    with prefect_api(cfg.runner.get("prefect_api_url")) as api:
+        outcomes = reconstruct_batch(todo)
+    t_end = time.perf_counter()
+    log.info("Prefect API %s (start-up %.1f s)", api["url"], api["startup_s"])
+    startup = started.get("t", t0) - t0
+    summary = {"api_startup_s": round(api["startup_s"], 3), "runner_startup_s": round(startup - api["startup_s"], 3),
+               "submit_s": round(started.get("submitted", t_end) - started.get("t", t0), 3),
+               "shutdown_s": round(t_end - started.get("collected", t_end), 3),  # the batch flow's end, the cluster's close
+               **phase_summary(phases), "scene_subflow": subflow}  # fmt: skip
+    log.info("orchestration: %s", json.dumps(summary))
+    return outcomes, startup, {"orchestration": summary, "phases": phases}
