@@ -1,7 +1,7 @@
 # The 2D-3D network's inference (flows/network_steps.py), after the semantic steps.
 # checkpoint: a tasks/nn/checkpoints.py file (it holds the network's config); null = not run.
-# Meant default once trained: ${semrecon_root:}/checkpoints/synthetic_small.pt
-checkpoint: null
+# The default is the small network shipped in checkpoints/ (trained on synthetic rooms: see its README).
+checkpoint: ${semrecon_root:}/checkpoints/synthetic_small.pt
 masks: consistent          # the views' label maps: consistent (masks step) | raw (segment step) | oracle (GT labels)
 num_views: 5               # keyframes per scene, spread evenly over the sequence (the paper uses 5)
 transfer_distance_m: 0.05  # scoring: GT vertices with no reconstructed vertex this near are unlabelled
