@@ -13,6 +13,7 @@ SMALL = [
     "runner.progress=false",
     "scoring.gt_density_per_m2=400",
     "scoring.visibility_frame_stride=4",
+    "network.checkpoint=null",  # the network's steps have their own tests (test_network_flow.py)
 ]
 
 

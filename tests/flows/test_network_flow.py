@@ -136,3 +136,17 @@ def test_the_cached_stages_give_the_networks_forward_pass(scene):
         whole = model(x, _views(ni, model.config, "cpu"), origin).feats.numpy()
     staged = store.open(scene["first"].outcomes["decode"].ref)["logits"][:]
     np.testing.assert_allclose(staged, whole, atol=1e-5)
+
+
+def test_the_default_run_uses_the_shipped_checkpoint_and_scores_its_labels(scene):
+    """A fresh clone's `semrecon run` ends in the network's labelled mesh: the default config
+    names the checkpoint that ships in checkpoints/, and it runs on the SMALL scene."""
+    from omegaconf import OmegaConf
+
+    default = OmegaConf.select(compose([]), "network.checkpoint")
+    assert default is not None and default.endswith("checkpoints/synthetic_small.pt")
+    m = reconstruct(scene["cfg"](checkpoint=default), str(scene["root"] / "shipped")).metrics
+    assert set(NETWORK_2D) <= set(m["steps"])
+    assert 0 <= m["miou"] <= 1 and 0 <= m["macc"] <= 1
+    labels = read_labels_txt(str(scene["root"] / "shipped" / "labels.txt"))
+    assert len(labels) == m["mesh_vertices"] and (labels > 0).any()
