@@ -35,7 +35,7 @@ def test_a_voxel_size_sweep_computes_the_poses_once_and_writes_one_output_per_me
 def test_score_rates_an_external_trajectory_and_mesh_against_the_synthetic_ground_truth(tmp_path):
     common = [*SMALL, f"paths.store={tmp_path / 'store'}", f"paths.outputs={tmp_path / 'out'}", "runner.orchestrator=none"]
     run_out = semrecon("run", *common).strip().splitlines()[-1].split("outputs: ")[1]
-    dataset_only = [o for o in common if not o.startswith("tracker.")]
+    dataset_only = [o for o in common if not o.startswith(("tracker.", "network."))]  # score has neither group
     text = semrecon("score", *dataset_only, f"trajectory={run_out}/trajectory.txt", f"mesh={run_out}/mesh.ply")
     scored = json.load(open(text.strip().splitlines()[-1].split("outputs: ")[1] + "/metrics.json"))
     ran = json.load(open(f"{run_out}/metrics.json"))
