@@ -2,20 +2,27 @@
 
 All trackers run in this one process on the same decoded frames (decoding is not timed):
 
-* semrecon ICP (``track_icp``, default ``ICPParams``) and its variants (photometric term on / off),
+* semrecon ICP (``track_icp``, default ``ICPParams``) and its variants: loop closure on, structure
+  (the Manhattan rotation prior of ``tasks.icp_structure``) on, relocalisation off, photometric term,
+  2 threads, source stride,
 * Open3D legacy hybrid RGB-D odometry (``o3d.pipelines.odometry.compute_rgbd_odometry``),
   frame to frame, ``depth_diff_max`` 0.03 (DESIGN.md: better than 0.07), at full resolution and at
   320x240, and its colour-only Jacobian,
 * Open3D tensor multi-scale hybrid odometry (``o3d.t.pipelines.odometry.rgbd_odometry_multi_scale``),
   frame to frame, iterations (20, 10, 5), other settings default (depth_max 4 m as the legacy one),
-* semrecon's current default tracker (``tasks.tracking.track_rgbd_odometry``: Open3D tensor odometry
-  frame to keyframe at 320x240).
+* semrecon's previous default tracker (``tasks.tracking.track_rgbd_odometry``: Open3D tensor odometry
+  frame to keyframe at 320x240),
+* Open3D's tensor frame-to-model SLAM (``o3d.t.pipelines.slam.Model``: point-to-plane tracking against
+  the raycast TSDF model at 2 cm voxels, depth_diff 0.07, Open3D's example settings
+  otherwise), unless ``--no-slam``.
 
 The Open3D peers get the same constant-velocity initial guess as semrecon's trackers; a failed
 legacy registration keeps the prediction and is counted as lost.
 
 Data:
-(a) ``synthetic``: the seeded synthetic room of ``tasks.synthetic`` with exact ground truth poses,
+(a) ``synthetic``: seeded synthetic rooms of ``tasks.synthetic`` with exact ground truth poses:
+    ``default`` (the generator's defaults), ``oblique`` (non-Manhattan: oblique walls and every
+    free-standing object at an arbitrary yaw) and ``fast`` (fast-motion segments, 3x the speed),
 (b) ``livingroom``: the 211 Augmented ICL-NUIM livingroom1 frames in ``../shared/data``, scored
     against ``open3d_estimated_trajectory.log`` (the output of Open3D's offline reconstruction
     system: a PEER, not ground truth) and, for frames 0-4, against the ground truth of
@@ -31,6 +38,7 @@ Run from the repository root:
     .venv/bin/python benchmarks/tracking.py                          # both data sets, all peers
     .venv/bin/python benchmarks/tracking.py --data livingroom --no-slow-peers
     .venv/bin/python benchmarks/tracking.py --data synthetic --frames 100
+    .venv/bin/python benchmarks/tracking.py --data synthetic --rooms default oblique fast --no-slow-peers
 """
 
 from __future__ import annotations
@@ -107,10 +115,17 @@ def load_livingroom(num_frames: Optional[int]) -> Data:
     return Data("livingroom", cam, colors, depths, ref[:n], peer, gt[: min(len(gt), n)])
 
 
-def load_synthetic(num_frames: int, seed: int) -> Data:
+ROOMS = {  # synthetic room variants: SyntheticConfig options over the defaults
+    "default": {},
+    "oblique": {"footprint": "oblique", "rotated_furniture": 1.0},  # not Manhattan-aligned
+    "fast": {"fast_motion": True},
+}
+
+
+def load_synthetic(num_frames: int, seed: int, room: str = "default") -> Data:
     from tasks.synthetic import SyntheticConfig, open_synthetic_sequence
 
-    seq = open_synthetic_sequence(SyntheticConfig(seed=seed, num_frames=num_frames))
+    seq = open_synthetic_sequence(SyntheticConfig(seed=seed, num_frames=num_frames, **ROOMS[room]))
     cam = getattr(seq, "depth_camera", None) or getattr(seq, "camera")
     colors, depths, poses = [], [], []
     for i in range(len(seq)):
@@ -118,7 +133,8 @@ def load_synthetic(num_frames: int, seed: int) -> Data:
         colors.append(np.ascontiguousarray(f.color))
         depths.append(np.ascontiguousarray(f.depth, dtype=np.float32))
         poses.append(np.asarray(f.pose, dtype=np.float64))
-    return Data(f"synthetic seed={seed}", cam, colors, depths, np.stack(poses), "ground truth")
+    label = f"synthetic seed={seed}" + ("" if room == "default" else f" room={room}")
+    return Data(label, cam, colors, depths, np.stack(poses), "ground truth")
 
 
 # --------------------------------------------------------------------------- trackers
@@ -199,6 +215,37 @@ def _frame_to_frame(data: Data, make_image: Callable, step: Callable):
             poses[i] = poses[i - 1] @ T
             velocity = T
         prev_img = img
+        seconds[i] = time.perf_counter() - t0
+    return poses, seconds, lost, []
+
+
+def _slam_o3d(data: Data, voxel_size: float = 0.02, depth_max: float = 4.0, depth_diff: float = 0.07):
+    """Open3D's tensor frame-to-model SLAM as in its examples/python/t_reconstruction_system/dense_slam.py."""
+    import open3d as o3d
+
+    slam = o3d.t.pipelines.slam
+    dev = o3d.core.Device("CPU:0")
+    K = o3d.core.Tensor(data.camera.K)
+    h, w = data.depths[0].shape
+    T = o3d.core.Tensor(np.eye(4))
+    model = slam.Model(voxel_size, 16, 40000, T, dev)
+    frame, raycast = slam.Frame(h, w, K, dev), slam.Frame(h, w, K, dev)
+    n = len(data.depths)
+    poses, seconds, lost = np.full((n, 4, 4), np.nan), np.zeros(n), np.zeros(n, bool)
+    for i in range(n):
+        t0 = time.perf_counter()
+        frame.set_data_from_image("depth", o3d.t.geometry.Image(np.round(data.depths[i] * 1000).astype(np.uint16)))
+        frame.set_data_from_image("color", o3d.t.geometry.Image(data.colors[i]))
+        if i > 0:
+            try:
+                res = model.track_frame_to_model(frame, raycast, 1000.0, depth_max, depth_diff)
+                T = T @ res.transformation
+            except RuntimeError:  # Open3D raises on a singular system: keep the last pose, lost
+                lost[i] = True
+        poses[i] = T.cpu().numpy()
+        model.update_frame_pose(i, T)
+        model.integrate(frame, 1000.0, depth_max, 8.0)
+        model.synthesize_model_frame(raycast, 1000.0, 0.1, depth_max, 8.0, False)
         seconds[i] = time.perf_counter() - t0
     return poses, seconds, lost, []
 
@@ -316,26 +363,36 @@ def print_table(data: Data, rows: list[Row], ours: list[str]) -> None:
             print(f"  {o.name}: {len(o.notes)} notes, first: {o.notes[:3]}")
     if data.reference_kind == "ground truth" and peers:
         o = rows[0]
-        print(f"summary: fps={1e3 / o.ms:.1f} ate_m={o.ate_m:.4f} best_peer_ate_m={min(p.ate_m for p in peers):.4f} "
+        # The summary line is the default room's; other rooms print theirs under another prefix.
+        prefix = "summary" if "room=" not in data.name else f"room summary ({data.name.split('room=')[1]})"
+        print(f"{prefix}: fps={1e3 / o.ms:.1f} ate_m={o.ate_m:.4f} best_peer_ate_m={min(p.ate_m for p in peers):.4f} "
               f"fastest_peer_fps={max(1e3 / p.ms for p in peers):.1f}")
 
 
 def bench(data: Data, args) -> None:
     variants = {
         "semrecon ICP (default, 1 thread)": ICPParams(),
+        "semrecon ICP + loop closure": ICPParams(loop_closure=True),
+        "semrecon ICP, relocalisation off": ICPParams(relocalisation=False),
         "semrecon ICP, 2 threads": replace(ICPParams(), num_threads=2),
         "semrecon ICP, finest source stride 2": replace(ICPParams(), source_stride=(1, 1, 2)),
         "semrecon ICP + photometric 3e-3": replace(ICPParams(), photometric_weight=3e-3),
         "semrecon ICP + Manhattan prior 0.01": replace(ICPParams(), manhattan_weight=0.01),
+        "semrecon ICP + planes 0.01": replace(ICPParams(), plane_weight=0.01),
+        "semrecon ICP + planes 0.1": replace(ICPParams(), plane_weight=0.1),
     }
+    if args.variants:
+        variants = {k: v for k, v in variants.items() if k == next(iter(variants)) or any(w in k for w in args.variants)}
     rows, ours = [], list(variants)
     for name, p in variants.items():
         print(f"[{data.name}] {name} ...", flush=True)
         rows.append(score(name, data, run_icp(data, p)))
-    peers = [("Open3D tensor hybrid (20,10,5) f2f", lambda: _tensor_o3d(data)),
+    peers = [] if args.no_peers else [("Open3D tensor hybrid (20,10,5) f2f", lambda: _tensor_o3d(data)),
              ("semrecon default (O3D tensor f2kf 320x240)", lambda: run_default_tracker(data)),
              ("Open3D legacy hybrid 320x240 dd=0.03 f2f", lambda: _legacy_o3d(data, 0.5, "hybrid"))]
-    if not args.no_slow_peers:
+    if not args.no_slam and not args.no_peers:
+        peers += [("Open3D t.pipelines.slam f2model 640x480", lambda: _slam_o3d(data))]
+    if not args.no_slow_peers and not args.no_peers:
         peers += [("Open3D legacy hybrid 640x480 dd=0.03 f2f", lambda: _legacy_o3d(data, 1.0, "hybrid")),
                   ("Open3D legacy colour 640x480 dd=0.03 f2f", lambda: _legacy_o3d(data, 1.0, "color"))]
     for name, fn in peers:
@@ -351,6 +408,11 @@ def main() -> None:
     ap.add_argument("--data", choices=["synthetic", "livingroom", "all"], default="all")
     ap.add_argument("--frames", type=int, default=300, help="synthetic frames (livingroom: up to its 211)")
     ap.add_argument("--seed", type=int, default=0, help="synthetic room seed")
+    ap.add_argument("--rooms", nargs="+", choices=sorted(ROOMS), default=["default"], help="synthetic room variants")
+    ap.add_argument("--no-slam", action="store_true", help="skip Open3D's frame-to-model SLAM peer (~0.3 s/frame)")
+    ap.add_argument("--no-peers", action="store_true", help="semrecon's variants only (no summary line)")
+    ap.add_argument("--variants", nargs="+", help="only the semrecon variants whose name contains one of these "
+                    "words (and the default), e.g. --variants planes Manhattan")
     ap.add_argument("--no-slow-peers", action="store_true",
                     help="skip the full-resolution legacy Open3D peers (~0.3-0.5 s/frame)")
     args = ap.parse_args()
@@ -359,9 +421,11 @@ def main() -> None:
     print(f"cores: {os.cpu_count()} (shared with other jobs while this runs: timings are noisy; peers are measured "
           f"in the same run), numba threads {numba.get_num_threads()}, load average {os.getloadavg()[0]:.2f}")
     todo = ["synthetic", "livingroom"] if args.data == "all" else [args.data]
+    todo = [t for name in todo for t in ([f"synthetic:{r}" for r in args.rooms] if name == "synthetic" else [name])]
     for name in todo:
         try:
-            data = load_synthetic(args.frames, args.seed) if name == "synthetic" else load_livingroom(None)
+            data = (load_synthetic(args.frames, args.seed, name.split(":")[1]) if name.startswith("synthetic")
+                    else load_livingroom(None))
         except (ImportError, FileNotFoundError) as e:
             print(f"\n== {name}: skipped ({type(e).__name__}: {e})")
             continue

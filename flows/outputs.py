@@ -104,6 +104,8 @@ def write_run_outputs(
         "invalid_gt_poses": len(fr.attrs["invalid_gt_poses"]),
         "tracked_frames": int(po.attrs["tracked_frames"]),
         "tracking_lost_frames": int(po.attrs["lost_frames"]),
+        "tracking_relocalised_frames": int(po.attrs.get("relocalised_frames", 0)),
+        "tracking_loop_closures": int(po.attrs.get("loop_closures", 0)),
         "tsdf_integrated_frames": int(ts.attrs["num_integrated"]),
         "mesh_vertices": int(ts["vertices"].shape[0]),
         **dict(sc.attrs["metrics"]),

@@ -214,6 +214,10 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
         with ctx.bar(n, "tracking") as bar:
             res = track(frames_iter, n, read_camera(fr), params_cls(**values), progress=bar.update)
         poses, lost = res.poses, res.lost
+        if hasattr(res, "relocalised"):  # the ICP tracker: recovered frames and loop closures
+            w.put("relocalised", res.relocalised)
+            w.attrs.update(relocalised_frames=int(res.relocalised.sum()), loop_closures=len(res.loops),
+                           tracker_keyframes=[int(k) for k in res.keyframes])
         w.put("fitness", res.fitness.astype(np.float32))
         w.put("frame_seconds", res.seconds.astype(np.float32))
     else:
@@ -232,9 +236,9 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
 def _poses_version(cfg: DictConfig) -> str:
     version = f"{tracking_task.VERSION}.{keyframes_task.VERSION}"
     if cfg.tracker.method == "icp":
-        from tasks import icp_tracker
+        from tasks import icp_tracker, loop_closure, relocalisation
 
-        version += f".icp{icp_tracker.VERSION}"
+        version += f".icp{icp_tracker.VERSION}.lc{loop_closure.VERSION}.rl{relocalisation.VERSION}"
     return version
 
 

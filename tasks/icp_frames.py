@@ -47,6 +47,7 @@ class FramePyramid:
     valid_share: float
     depth0: np.ndarray  # the finest level's depth
     edge_rel_diff: float
+    planes: Optional[list] = None  # dominant planes (tasks.icp_structure.extract_planes), made on demand
 
     def with_finest_normals(self) -> "FramePyramid":
         lvl = self.levels[0]

@@ -8,6 +8,10 @@ world by the ICP estimate, are clustered on the axes they lie near, and the clus
 must map onto their axes: a constraint on the absolute rotation that does not accumulate drift.
 It enters ICP's Gauss-Newton as extra rotation rows (``manhattan_normal_equations``).
 
+A second, relative form (``extract_planes``, ``plane_normal_equations``): the dominant planes of
+the frame and of its keyframe, matched under the current estimate, give same-plane (normal and
+offset), parallel and perpendicular residuals.
+
 Normals are taken from a coarse pyramid level (80x60 by default): clustering needs directions,
 not resolution. Conventions as in ``tasks.icp_tracker`` (camera-to-world rotations, OpenCV axes).
 """
@@ -119,3 +123,99 @@ def manhattan_normal_equations(
         H[3:, 3:] += c.share * (J.T @ J)
         g[3:] += c.share * (J.T @ (a - b))
     return H, g
+
+
+# --------------------------------------------------------------------------- planes
+@dataclass
+class Plane:
+    """A dominant plane of one frame, in its camera frame: unit ``normal`` facing the camera and
+    ``offset`` d with normal . x + d = 0 (d > 0: the distance to the camera), ``share`` of the
+    frame's valid normals on it."""
+
+    normal: np.ndarray
+    offset: float
+    share: float
+
+
+def extract_planes(
+    V: np.ndarray, N: np.ndarray, angle_deg: float = 10.0, offset_m: float = 0.03, min_share: float = 0.05,
+    max_directions: int = 3,
+) -> list[Plane]:
+    """Dominant planes of a vertex / normal map (a coarse pyramid level: 80x60 is plenty): up to
+    ``max_directions`` normal directions (most populated first), each split by facing sign and by
+    offset (a 1D mode search with an ``offset_m`` window); planes with fewer than ``min_share`` of
+    the valid normals are dropped."""
+    n_all = N.reshape(-1, 3).astype(np.float64)
+    ok = np.any(n_all != 0.0, axis=1) & (V.reshape(-1, 3)[:, 2] > 0)
+    n, p = n_all[ok], V.reshape(-1, 3)[ok].astype(np.float64)
+    if len(n) < 50:
+        return []
+    total = len(n)
+    cos_tol = math.cos(math.radians(angle_deg))
+    rng = np.random.default_rng(0)
+    free = np.ones(len(n), bool)
+    planes: list[Plane] = []
+    for _ in range(max_directions):
+        d, count = _dominant_direction(n[free], cos_tol, rng)
+        if d is None or count < min_share * total:
+            break
+        dots = n @ d
+        for sign in (1.0, -1.0):
+            members = free & (sign * dots > cos_tol)
+            normal = sign * d
+            offs = -(p[members] @ normal)
+            idx = np.flatnonzero(members)
+            while len(offs) >= min_share * total:
+                hist_edges = np.arange(offs.min(), offs.max() + offset_m, offset_m)
+                if len(hist_edges) < 2:
+                    hist_edges = np.array([offs.min(), offs.min() + offset_m])
+                counts, edges = np.histogram(offs, bins=hist_edges)
+                centre = 0.5 * (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1])
+                near = np.abs(offs - centre) < offset_m
+                centre = float(np.median(offs[near]))
+                near = np.abs(offs - centre) < offset_m
+                if near.sum() < min_share * total:
+                    break
+                planes.append(Plane(normal.copy(), centre, float(near.sum()) / total))
+                free[idx[near]] = False
+                offs, idx = offs[~near], idx[~near]
+        free &= np.abs(dots) <= cos_tol  # this direction is used up
+    return planes
+
+
+def plane_normal_equations(
+    src: list[Plane], ref: list[Plane], T: np.ndarray, angle_deg: float = 10.0, offset_m: float = 0.05
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """(H 6x6, g 6, constraints) of plane-to-plane residuals between a frame's planes ``src`` and
+    the keyframe's ``ref`` under ``T`` (source -> reference), for the left update T <- exp(xi) T
+    (xi = translation, rotation). A source plane moves to n' = R n, d' = d - n'.t. With a
+    reference plane parallel to it (within ``angle_deg``): n' - n_r (rotation), plus d' - d_r
+    (translation along n_r) when the offsets agree within ``offset_m`` (the same plane);
+    perpendicular to it: n' . n_r. Each constraint is weighted by the smaller plane share."""
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    m = 0
+    cos_tol, sin_tol = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+    R, t = T[:3, :3], T[:3, 3]
+    for s in src:
+        n1 = R @ s.normal
+        d1 = s.offset - n1 @ t
+        nx = np.array([[0.0, -n1[2], n1[1]], [n1[2], 0.0, -n1[0]], [-n1[1], n1[0], 0.0]])
+        for r in ref:
+            w = min(s.share, r.share)
+            c = float(n1 @ r.normal)
+            if c > cos_tol:  # parallel, same facing: d(n')/dw = -[n']x
+                J = -nx
+                H[3:, 3:] += w * (J.T @ J)
+                g[3:] += w * (J.T @ (n1 - r.normal))
+                m += 1
+                if abs(d1 - r.offset) < offset_m:  # the same plane: d(d')/dv = -n'
+                    H[:3, :3] += w * np.outer(n1, n1)
+                    g[:3] += w * (-n1) * (d1 - r.offset)
+                    m += 1
+            elif abs(c) < sin_tol:  # perpendicular: d(n'.n_r)/dw = n' x n_r
+                j = np.cross(n1, r.normal)
+                H[3:, 3:] += w * np.outer(j, j)
+                g[3:] += w * j * c
+                m += 1
+    return H, g, m

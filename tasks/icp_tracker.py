@@ -12,18 +12,23 @@ Per frame:
 2. Gauss-Newton on SE(3), coarse to fine, registering the frame (source) to the current keyframe
    (reference): projective data association, point-to-plane residuals, Huber x (1/z)^2 weights,
    normal-agreement gate, a 6x6 normal equation summed per image row by a numba kernel. Optional
-   terms: photometric (``photometric_weight``) and a Manhattan rotation prior
-   (``manhattan_weight``, ``tasks.icp_structure``); both are off by default because
+   terms: photometric (``photometric_weight``), a Manhattan rotation prior (``manhattan_weight``)
+   and plane-to-plane constraints between the frame's and the keyframe's dominant planes
+   (``plane_weight``; both in ``tasks.icp_structure``); all off by default because
    ``benchmarks/tracking.py`` measured them to cost time without a consistent accuracy gain.
    The initial guess is the constant-velocity prediction.
 3. Checks: a frame is lost when it has too little depth, too small an inlier share, too large a
    residual, a degenerate Hessian (a flat wall leaves the translation along it free) or a result
    too far from the prediction. A failed registration to the keyframe is retried against the
-   previous frame (the nearest view); if that fails too, the frame keeps the predicted pose,
-   is flagged lost (never silently wrong) and tracking re-anchors on it.
+   previous frame (the nearest view); if that fails too, it is relocalised against the verified
+   keyframes (``tasks.relocalisation``: ORB + RANSAC PnP, then ICP, both must agree); if that
+   fails, the frame keeps the predicted pose, is flagged lost (never silently wrong) and
+   tracking re-anchors on it. Keyframes anchored on a lost frame are not relocalisation targets.
 4. Keyframe switch after ``keyframe_translation_m`` / ``keyframe_rotation_deg`` of motion from the
    keyframe or when less than ``keyframe_min_overlap`` of the frame lands on it: drift
    accumulates only at keyframe changes, not every frame.
+5. Optionally (``loop_closure.enabled``), after the last frame: loops between keyframes verified by
+   ICP and a pose graph (``tasks.loop_closure``); every frame moves with its keyframe.
 
 Threads: ``num_threads`` = 1 by default. The kernels scale to 2 cores on an idle machine
 (~1.8x), but on a shared machine a fork-join kernel waits for its slowest thread and ran 5-20x
@@ -39,7 +44,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
 import numpy as np
@@ -47,10 +52,15 @@ import numpy as np
 from tasks import icp_kernels as K
 from tasks.camera import PinholeCamera
 from tasks.icp_frames import FramePyramid, build_pyramid
-from tasks.icp_structure import axis_clusters, manhattan_frame, manhattan_normal_equations
+from tasks.icp_structure import (
+    axis_clusters, extract_planes, manhattan_frame, manhattan_normal_equations, plane_normal_equations,
+)  # fmt: skip
+from tasks.loop_closure import LoopClosureParams, close_loops, correct_poses
+from tasks.relocalisation import Features, RelocalisationParams
+from tasks import relocalisation as reloc
 from tasks.tracking import TrackingResult, rotation_deg
 
-VERSION = "1"
+VERSION = "2"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
 
 
 @dataclass(frozen=True)
@@ -84,9 +94,21 @@ class ICPParams:
     max_jump_deg: float = 20.0  # ... or rotated this much from it
     manhattan_weight: float = 0.0  # Manhattan rotation prior, relative to ICP's rotation information (0 = off)
     manhattan_angle_deg: float = 10.0  # normals within this angle of a Manhattan axis belong to it
+    plane_weight: float = 0.0  # plane-to-plane (same / parallel / perpendicular) term vs ICP's information (0 = off)
+    plane_angle_deg: float = 10.0  # planes within this angle are parallel (or perpendicular within it)
+    plane_offset_m: float = 0.05  # parallel planes whose offsets agree this well are the same plane
     num_threads: int = 1  # numba threads per kernel (0: all cores); see the module docstring
+    relocalisation: RelocalisationParams = RelocalisationParams()  # lost frames (a mapping in configs)
+    loop_closure: LoopClosureParams = LoopClosureParams()  # pose graph over keyframes (a mapping in configs)
 
     def __post_init__(self) -> None:
+        # Configs give the nested settings as mappings.
+        for name, cls in (("relocalisation", RelocalisationParams), ("loop_closure", LoopClosureParams)):
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                object.__setattr__(self, name, cls(**value))
+            elif isinstance(value, bool):  # `loop_closure: true` is short for enabled
+                object.__setattr__(self, name, cls(enabled=value))
         n = self.pyramid_levels
         if n < 1 or self.finest_downsample < 0:
             raise ValueError("pyramid_levels must be >= 1 and finest_downsample >= 0")
@@ -140,6 +162,21 @@ class _Registration:
     why: str = ""
 
 
+@dataclass
+class Keyframe:
+    """A keyframe of the tracker: the frame it is, its pose (camera-to-world), the keyframe its
+    pose was measured against (``parent``; -1 when anchored on a lost frame's prediction) and
+    whether its pose traces back to the first frame through verified registrations only. The
+    pyramid and features are kept only when loop closure or relocalisation needs them."""
+
+    frame: int
+    pose: np.ndarray
+    parent: int
+    verified: bool
+    pyramid: Optional[FramePyramid] = None
+    features: Optional[Features] = None
+
+
 class ICPTracker:
     """Stateful tracker: feed frames with ``track(color, depth)``; see ``track_icp``."""
 
@@ -162,6 +199,12 @@ class ICPTracker:
         self.last_registration: Optional[_Registration] = None  # for diagnostics
         self.manhattan: Optional[np.ndarray] = None  # world Manhattan axes (columns), once found
         self._rows: dict = {}
+        self.keyframes: list[Keyframe] = []
+        self.frame_index = -1  # of the frame being tracked (track and skip calls so far - 1)
+        self.anchor = -1  # keyframe the last frame's pose is relative to (index into keyframes)
+        self.relocalised = False  # whether the last frame was relocalised
+        self.num_relocalised = 0
+        self._keep = params.loop_closure.enabled or params.relocalisation.enabled
 
     def prepare(self, color: Optional[np.ndarray], depth: np.ndarray) -> FramePyramid:
         """The pyramid (vertex, normal and, for the photometric term, intensity maps) of a frame."""
@@ -191,6 +234,12 @@ class ICPTracker:
         ref.with_finest_normals()
         stats = None
         Hm = None
+        src_planes = ref_planes = None
+        if p.plane_weight > 0:
+            for pyr in (src, ref):
+                if pyr.planes is None:
+                    pyr.planes = extract_planes(pyr.levels[-1].V, pyr.levels[-1].N, p.plane_angle_deg)
+            src_planes, ref_planes = src.planes, ref.planes
         for li in range(n - 1, -1, -1):  # coarse (index n-1) to fine (0)
             k = n - 1 - li  # index into the coarse-to-fine parameter tuples
             s, r = src.levels[li], ref.levels[li]
@@ -223,6 +272,15 @@ class ICPTracker:
                         lam = p.manhattan_weight * np.trace(Hm[3:, 3:]) / 3.0
                         Hm = Hm + lam * Hs
                         g = g + lam * gs
+                if li == 0 and src_planes and ref_planes:  # finest level only: ~0.4 ms per iteration in Python
+                    Hs, gs, _ = plane_normal_equations(src_planes, ref_planes, T, p.plane_angle_deg, p.plane_offset_m)
+                    # Relative to ICP's own information per block (metres vs radians differ).
+                    lt = p.plane_weight * np.trace(Hm[:3, :3]) / 3.0
+                    lr = p.plane_weight * np.trace(Hm[3:, 3:]) / 3.0
+                    Hm = Hm.copy()
+                    Hm[:3, :3] += lt * Hs[:3, :3]
+                    Hm[3:, 3:] += lr * Hs[3:, 3:]
+                    g = g + np.r_[lt * gs[:3], lr * gs[3:]]
                 if rows_p is not None:
                     K.photometric_normal_equations(
                         s.V, s.I, r.V, r.I, r.Gx, r.Gy, r.fx, r.fy, r.cx, r.cy, T,
@@ -277,11 +335,51 @@ class ICPTracker:
             n = frame.levels[-1].N.reshape(-1, 3) @ pose[:3, :3].T.astype(np.float32)
             self.manhattan = manhattan_frame(n, self.params.manhattan_angle_deg)
 
-    def _new_keyframe(self, frame: FramePyramid, pose: np.ndarray, why: str) -> None:
+    def _new_keyframe(
+        self, frame: FramePyramid, color: Optional[np.ndarray], depth: np.ndarray, pose: np.ndarray, why: str,
+        parent: int,
+    ) -> None:
+        """``parent``: the keyframe the pose was measured against (-1: unverified, a lost frame)."""
         self.ref, self.ref_pose = frame, pose
         self._find_manhattan(frame, pose)
         self.num_keyframes += 1
         self.keyframe_reasons[why] = self.keyframe_reasons.get(why, 0) + 1
+        verified = parent < 0 and not self.keyframes or parent >= 0 and self.keyframes[parent].verified
+        kf = Keyframe(self.frame_index, pose, parent, verified)
+        if self._keep:
+            kf.pyramid = frame.with_finest_normals() if self.params.loop_closure.enabled else frame
+            if self.params.relocalisation.enabled and color is not None and verified:
+                kf.features = reloc.keyframe_features(color, depth, self.camera, self.params.relocalisation,
+                                                      self.params.depth_min_m, self.params.depth_max_m)
+        self.keyframes.append(kf)
+        self.anchor = len(self.keyframes) - 1
+
+    def _relocalise(self, frame: FramePyramid, color: Optional[np.ndarray]) -> Optional[tuple[np.ndarray, int, str]]:
+        """(pose, keyframe index, note) of a lost frame by ORB + PnP against the verified keyframes,
+        refined by ICP against the best one; None when no keyframe gives a pose that PnP and ICP
+        agree on and ICP's checks pass."""
+        rp = self.params.relocalisation
+        if color is None:
+            return None
+        cands = [(k, kf) for k, kf in enumerate(self.keyframes) if kf.features is not None and kf.pyramid is not None]
+        if not cands:
+            return None
+        query = reloc.frame_features(color, rp)
+        ranked = reloc.rank_keyframes(query, [kf.features for _, kf in cands], rp)
+        for c, matches in ranked:
+            k, kf = cands[c]
+            T_q_k, inliers, _ = reloc.absolute_pose(query, kf.features, matches, self.camera, rp)
+            if T_q_k is None:
+                continue
+            T_init = _inv(T_q_k)  # query -> keyframe: source -> reference
+            reg = self.register(frame, kf.pyramid, T_init)
+            _, why = self._check(reg, kf.pose, kf.pose @ reg.T)  # no motion prior after a jump
+            d = _inv(T_init) @ reg.T
+            if why or np.linalg.norm(d[:3, 3]) > rp.max_icp_disagreement_m or rotation_deg(d) > rp.max_icp_disagreement_deg:
+                continue
+            self.last_registration = reg
+            return kf.pose @ reg.T, k, f"{inliers} PnP inliers of {len(matches)} matches, keyframe of frame {kf.frame}"
+        return None
 
     def track(self, color: Optional[np.ndarray], depth: np.ndarray) -> tuple[np.ndarray, bool, float, str]:
         """(pose camera-to-world, lost, inlier share, note) of the next frame."""
@@ -297,13 +395,15 @@ class ICPTracker:
 
     def _track(self, color: Optional[np.ndarray], depth: np.ndarray) -> tuple[np.ndarray, bool, float, str]:
         p = self.params
+        self.frame_index += 1
+        self.relocalised = False
         frame = self.prepare(color, depth)
         if self.ref is None:
             if frame.valid_share < p.min_valid_depth_share:
                 raise _NoStart()
-            self.ref, self.ref_pose, self.prev_pose, self.prev = frame, np.eye(4), np.eye(4), frame
-            self.gap, self.num_keyframes, self.prev_lost = 1, 1, False
-            self._find_manhattan(frame, np.eye(4))
+            self.prev_pose, self.prev = np.eye(4), frame
+            self.gap, self.num_keyframes, self.prev_lost = 1, 0, False
+            self._new_keyframe(frame, color, depth, np.eye(4), "first", -1)
             return np.eye(4), False, 1.0, ""
         predicted = self.prev_pose @ np.linalg.matrix_power(self.velocity, self.gap)
         if frame.valid_share < p.min_valid_depth_share:
@@ -322,10 +422,19 @@ class ICPTracker:
             if not why2:
                 reg, pose, why, kf_why = reg2, pose2, "", "fallback"
                 self.last_registration = reg2
+        if why and self.params.relocalisation.enabled:
+            found = self._relocalise(frame, color)
+            if found is not None:
+                # Back on a verified keyframe; the velocity of the last good frame is kept.
+                pose, k, note = found
+                self._new_keyframe(frame, color, depth, pose, "relocalised", k)
+                self.prev_pose, self.gap, self.prev, self.prev_lost = pose, 1, frame, False
+                self.relocalised, self.num_relocalised = True, self.num_relocalised + 1
+                return pose, False, self.last_registration.inlier_share, f"relocalised ({note}) after: {why}"
         if why:
             # Lost: keep the prediction (flagged, never silently wrong) and re-anchor on this
             # frame, so tracking goes on from here; the velocity of the last good frame is kept.
-            self._new_keyframe(frame, predicted, "lost")
+            self._new_keyframe(frame, color, depth, predicted, "lost", -1)
             self.prev_pose, self.gap, self.prev, self.prev_lost = predicted, 1, frame, True
             return predicted, True, reg.inlier_share, why
         if self.gap == 1:  # after skipped frames the last velocity is kept
@@ -338,18 +447,30 @@ class ICPTracker:
             else ""
         )
         if kf_why:
-            self._new_keyframe(frame, pose, kf_why)
+            self._new_keyframe(frame, color, depth, pose, kf_why, self.anchor)
         self.prev_pose, self.gap, self.prev, self.prev_lost = pose, 1, frame, False
         return pose, False, reg.inlier_share, ""
 
     def skip(self) -> None:
         """An invalid frame: the constant-velocity prediction spans one more frame."""
+        self.frame_index += 1
         if self.prev_pose is not None:
             self.gap += 1
 
 
 class _NoStart(Exception):
     pass
+
+
+@dataclass
+class ICPTrackingResult(TrackingResult):
+    """``TrackingResult`` plus: ``relocalised`` (N,) frames recovered by relocalisation (not lost);
+    ``keyframes`` the frame index of each keyframe; ``loops`` the keyframe pairs (earlier, later)
+    that loop closure kept in the pose graph (empty when it is off or found none)."""
+
+    relocalised: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    keyframes: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    loops: list = field(default_factory=list)
 
 
 def track_icp(
@@ -365,11 +486,16 @@ def track_icp(
     usable frame at identity, NaN for invalid frames (and frames before the first usable one);
     ``lost`` flags frames whose pose is the constant-velocity prediction because registration
     failed (``notes`` say why); ``seconds`` is the tracking time per frame (decoding excluded);
-    ``fitness`` is the inlier share of the finest ICP level.
+    ``fitness`` is the inlier share of the finest ICP level. A lost frame is first relocalised
+    against the keyframes (``params.relocalisation``); with ``params.loop_closure.enabled`` the
+    keyframe poses are optimised over loop edges at the end and every frame moves with the
+    keyframe it was tracked against (the poses returned are the corrected ones).
     """
     tracker = ICPTracker(camera, params)
     poses = np.full((num_frames, 4, 4), np.nan)
     lost = np.zeros(num_frames, bool)
+    relocalised = np.zeros(num_frames, bool)
+    anchors = np.full(num_frames, -1)
     seconds = np.zeros(num_frames)
     fitness = np.zeros(num_frames)
     notes: list[str] = []
@@ -381,10 +507,10 @@ def track_icp(
         if valid:
             try:
                 pose, lost[i], fitness[i], why = tracker.track(color, depth)
-                poses[i] = pose
+                poses[i], anchors[i], relocalised[i] = pose, tracker.anchor, tracker.relocalised
                 started = True
                 if why:
-                    notes.append(f"frame {i} lost: {why}")
+                    notes.append(f"frame {i} {'relocalised' if relocalised[i] else 'lost'}: {why}")
             except _NoStart:
                 notes.append(f"frame {i}: too little depth to start tracking on")
         else:
@@ -394,6 +520,27 @@ def track_icp(
             progress(1)
     if not started:
         raise ValueError("icp tracker: the sequence has no valid frame with depth to start from")
+    loops: list = []
+    if params.loop_closure.enabled:
+        t0 = time.perf_counter()
+        kfs = tracker.keyframes
+        old = np.stack([kf.pose for kf in kfs])
+        import numba
+
+        before = numba.get_num_threads()
+        numba.set_num_threads(tracker._threads)  # as in track(): the tracker's thread count
+        try:
+            lc = close_loops(old, [kf.pyramid for kf in kfs], [kf.parent for kf in kfs], tracker.register,
+                             params.loop_closure)
+        finally:
+            numba.set_num_threads(before)
+        poses = correct_poses(poses, anchors, old, lc.keyframe_poses)
+        loops = [(int(kfs[a].frame), int(kfs[b].frame)) for a, b in lc.kept]
+        seconds[-1] += time.perf_counter() - t0  # the optimisation runs once, after the last frame
+        notes.append(f"loop closure: {len(lc.candidates)} candidates, {len(lc.verified)} verified by ICP, "
+                     f"{len(lc.kept)} kept by the pose graph ({time.perf_counter() - t0:.2f} s)")
     why = ", ".join(f"{k} {v}" for k, v in sorted(tracker.keyframe_reasons.items()))
-    notes.append(f"{tracker.num_keyframes} keyframes ({why or 'first only'}), {int(lost.sum())} frames lost")
-    return TrackingResult(poses, lost, seconds, fitness, notes)
+    notes.append(f"{tracker.num_keyframes} keyframes ({why or 'first only'}), {int(lost.sum())} frames lost, "
+                 f"{int(relocalised.sum())} relocalised")
+    return ICPTrackingResult(poses, lost, seconds, fitness, notes, relocalised,
+                             np.array([kf.frame for kf in tracker.keyframes], int), loops)

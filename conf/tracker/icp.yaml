@@ -12,3 +12,7 @@ icp:
   keyframe_min_overlap: 0.5
   manhattan_weight: 0.0      # Manhattan rotation prior (0 = off)
   num_threads: 1
+  relocalisation:              # lost frames: ORB + pycolmap RANSAC PnP against keyframes, then ICP (tasks/relocalisation.py)
+    enabled: true
+  loop_closure:                # keyframe pose graph, Open3D LM + line process (tasks/loop_closure.py); poses artifact holds the corrected poses
+    enabled: false

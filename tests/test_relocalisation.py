@@ -1,0 +1,90 @@
+"""Relocalisation of lost frames (tasks.relocalisation, used by tasks.icp_tracker).
+
+Exact 320x240 renders of the box room of tests/scenes.py, painted with 7 cm blocks of random grey
+so that ORB finds corners (the smooth texture of test_icp_tracker has none).
+"""
+
+import numpy as np
+import pytest
+
+from tasks import relocalisation as R
+from tasks.icp_tracker import ICPParams, track_icp
+from tasks.trajectory_metrics import absolute_trajectory_error
+from tests.scenes import box_room_scene, look_at, render_depth
+from tests.test_icp_tracker import CAM, relative_errors
+
+
+def blocks(points):
+    """Grey value of world points: one pseudo-random value per 7 cm cube."""
+    c = np.floor(points / 0.07).astype(np.int64)
+    return 30 + 0.8 * ((c[..., 0] * 73856093 ^ c[..., 1] * 19349663 ^ c[..., 2] * 83492791) % 251)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return box_room_scene()
+
+
+def render(scene, pose):
+    depth = render_depth(scene, CAM, pose)
+    v, u = np.mgrid[0 : CAM.height, 0 : CAM.width]
+    pts = np.stack([(u - CAM.cx) / CAM.fx * depth, (v - CAM.cy) / CAM.fy * depth, depth], -1)
+    grey = np.where(depth > 0, blocks(pts @ pose[:3, :3].T + pose[:3, 3]), 0).clip(0, 255).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=2), depth
+
+
+def path(n=45):
+    """~2 cm per frame across the room, looking at the sphere."""
+    a = np.arange(n) / n
+    return np.stack([look_at([-1.0 + 0.8 * t, 0.1 * np.sin(3 * t), -0.5 + 0.3 * t],
+                             [0.5 + 0.5 * np.sin(2 * t), 0.3, 0.2 + 0.4 * t]) for t in a])
+
+
+def run(frames, **relocalisation):
+    params = ICPParams(relocalisation=relocalisation) if relocalisation else ICPParams()
+    return track_icp(((True, c, d) for c, d in frames), len(frames), CAM, params)
+
+
+def test_pnp_recovers_the_pose_between_two_views(scene):
+    gt = path()
+    (c0, d0), (c1, _) = render(scene, gt[0]), render(scene, gt[12])
+    kf = R.keyframe_features(c0, d0, CAM)
+    assert len(kf.points) > 100
+    # 3D points are in the keyframe's camera and project back onto their keypoints
+    uv = kf.points[:, :2] / kf.points[:, 2:] * [CAM.fx, CAM.fy] + [CAM.cx, CAM.cy]
+    np.testing.assert_allclose(uv, kf.uv, atol=0.51)
+    query = R.frame_features(c1)
+    (k, matches), *_ = R.rank_keyframes(query, [kf], R.RelocalisationParams())
+    T, inliers, why = R.absolute_pose(query, kf, matches, CAM, R.RelocalisationParams())
+    assert why == "" and inliers >= 20
+    T_true = np.linalg.inv(gt[12]) @ gt[0]  # keyframe camera -> query camera
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.02
+
+
+def test_dropped_frames_are_relocalised_not_guessed(scene):
+    gt = path()
+    keep = np.r_[0:15, 30:45]  # 15 frames (30 cm) dropped: frame 15 is where frame 30 was
+    frames = [render(scene, T) for T in gt[keep]]
+    without = run(frames, enabled=False)
+    assert without.lost[15], without.notes  # ICP from the constant-velocity guess cannot bridge it
+    res = run(frames)  # relocalisation is on by default
+    assert res.relocalised[15] and not res.lost.any(), res.notes
+    assert any("frame 15 relocalised" in n for n in res.notes)
+    err = relative_errors(res.poses, gt[keep])
+    assert err[:, 0].max() < 0.005 and err[:, 1].max() < 0.5, err.max(0)
+    assert absolute_trajectory_error(res.poses, gt[keep]).rmse < 0.002
+    assert 15 in res.keyframes  # tracking re-anchors on the relocalised frame
+
+
+def test_a_view_no_keyframe_saw_stays_lost(scene):
+    gt = path(24)
+    frames = [render(scene, T) for T in gt]
+    far = look_at([1.2, -0.6, 0.6], [-1.5, 0.5, -0.5])  # another corner, looking the other way
+    frames[10] = render(scene, far)
+    res = run(frames)
+    assert res.lost[10] and not res.relocalised[10], res.notes
+    gt_jump = gt.copy()
+    gt_jump[10] = far
+    err = relative_errors(res.poses, gt_jump)
+    good = ~res.lost
+    assert err[good, 0].max() < 0.005 and err[good, 1].max() < 0.5, (err[good], res.notes)
