@@ -8,9 +8,10 @@ For each setting a fresh store, so every step is computed. Columns:
 * ``steps``: the sum over scenes and steps of the step times (``timings_s`` in each metrics.json);
 * ``outputs``: the sum over scenes of writing the run folder (``wall_seconds`` minus its steps);
 * ``tables``: writing the batch's CSV / Parquet tables, plots and report.html;
-* ``overhead``: ``wall - start-up - tables - (steps + outputs) / workers``, what the orchestration
-  costs beyond the ideal split of the work over the workers (negative = noise); ``share`` is
-  overhead / (wall - start-up).
+* ``shutdown``: the batch flow's end and the Dask cluster's close (fixed per batch, like start-up);
+* ``overhead``: ``wall - start-up - shutdown - tables - (steps + outputs) / workers``, what the
+  orchestration costs beyond the ideal split of the work over the workers (negative = noise);
+  ``share`` is overhead / (wall - start-up - shutdown). The ``wall`` column is shown without start-up.
 
 A second table splits the orchestration into the phases ``flows.batch`` stamps (``batch.json``),
 summed over scenes: ``dispatch`` (a free worker, or the submission, to the scene task's body:
@@ -60,10 +61,12 @@ def measure(tmp: str, name: str, frames: int, size: tuple[int, int], seeds: list
     outputs = sum(r["wall_s"] for r in rows) - steps
     workers = 1 if cfg.batch.runner == "sequential" or cfg.runner.orchestrator == "none" else int(cfg.batch.workers)
     tables = result.extra["tables_s"]
-    overhead = wall - result.startup_s - tables - (steps + outputs) / workers
+    phases = result.extra.get("orchestration") or {}
+    shutdown = phases.get("shutdown_s", 0.0)  # the batch flow's end and the Dask cluster's close: a fixed cost, like start-up
+    overhead = wall - result.startup_s - shutdown - tables - (steps + outputs) / workers
     return {"setting": name, "scenes": len(rows), "workers": workers, "wall": wall, "startup": result.startup_s, "steps": steps,
-            "outputs": outputs, "tables": tables, "overhead": overhead, "share": overhead / max(wall - result.startup_s, 1e-9),
-            "phases": result.extra.get("orchestration")}  # fmt: skip
+            "outputs": outputs, "tables": tables, "overhead": overhead, "share": overhead / max(wall - result.startup_s - shutdown, 1e-9),
+            "shutdown": shutdown, "phases": phases or None}  # fmt: skip
 
 
 def main() -> None:
@@ -92,15 +95,16 @@ def main() -> None:
                                    tuple(args.single_size), [0], ["batch.runner=sequential", f"batch.scene_subflow={str(sub).lower()}"]))  # fmt: skip
     print(f"\nsynthetic scenes of {args.frames} frames at {args.size[0]}x{args.size[1]}; "
           f"the long scene {args.single_frames} frames at {args.single_size[0]}x{args.single_size[1]}; seconds\n")
-    print("| setting | scenes | workers | wall | steps | outputs | tables | overhead | overhead share |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| setting | scenes | workers | wall | steps | outputs | tables | shutdown | overhead | overhead share |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in out:
         print(f"| {r['setting']} | {r['scenes']} | {r['workers']} | {r['wall'] - r['startup']:.1f} | {r['steps']:.1f} | {r['outputs']:.1f} "
-              f"| {r['tables']:.1f} | {r['overhead']:.1f} | {100 * r['share']:.1f} % |")  # fmt: skip
+              f"| {r['tables']:.1f} | {r['shutdown']:.1f} | {r['overhead']:.1f} | {100 * r['share']:.1f} % |")  # fmt: skip
     print("\nstart-up (Prefect API server + task runner / Dask cluster), not in the wall column above:")
     for r in out:
         p = r["phases"]
-        split = f" (API {p['api_startup_s']:.1f} s, task runner {p['runner_startup_s']:.1f} s)" if p else ""
+        split = (f" (API server {p['api_startup_s']:.1f} s, batch flow run {p['flow_start_s']:.1f} s, task runner {p['runner_startup_s']:.1f} s)"
+                 if p else "")  # fmt: skip
         print(f"  {r['setting']}: {r['startup']:.1f} s{split}")
     print("\norchestration phases, seconds summed over scenes (batch.json):\n")
     print("| setting | submit | dispatch | flow in | step tasks | flow out | collect | shutdown |")

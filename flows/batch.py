@@ -317,6 +317,19 @@ def task_runner(batch_cfg: DictConfig):
     return DaskTaskRunner(cluster_class="distributed.LocalCluster", cluster_kwargs=kwargs)
 
 
+def _start_task_runner(batch_cfg: DictConfig) -> None:
+    """Start the batch flow's task runner now. prefect-dask creates its LocalCluster (or connects to
+    ``dask_address``) lazily, inside the first ``submit``: left there, the cluster's start (worker
+    processes, their preloads) was charged to the first scene and to the orchestration overhead."""
+    from prefect.context import FlowRunContext
+
+    runner = FlowRunContext.get().task_runner
+    if hasattr(type(runner), "client"):  # prefect_dask.DaskTaskRunner
+        client = runner.client
+        if not batch_cfg.get("dask_address"):
+            client.wait_for_workers(int(batch_cfg.workers), timeout=120)
+
+
 def _run_with_prefect(cfg: DictConfig, todo: list[SceneJob]) -> tuple[dict, float, dict]:
     from prefect import flow, task
     from prefect.cache_policies import NO_CACHE
@@ -335,6 +348,8 @@ def _run_with_prefect(cfg: DictConfig, todo: list[SceneJob]) -> tuple[dict, floa
 
     @flow(name="reconstruct_batch", task_runner=task_runner(cfg.batch), persist_result=False, validate_parameters=False)
     def reconstruct_batch(jobs: list[SceneJob]) -> dict:
+        started["flow"] = time.perf_counter()
+        _start_task_runner(cfg.batch)
         started["t"] = time.perf_counter()  # the API is up and the task runner (Dask cluster) started
         futures = {scene_task.with_options(task_run_name=f"scene/{j.scene}").submit(j, subflow, time.time()): j for j in jobs}
         started["submitted"] = time.perf_counter()
@@ -353,7 +368,8 @@ def _run_with_prefect(cfg: DictConfig, todo: list[SceneJob]) -> tuple[dict, floa
     t_end = time.perf_counter()
     log.info("Prefect API %s (start-up %.1f s)", api["url"], api["startup_s"])
     startup = started.get("t", t0) - t0
-    summary = {"api_startup_s": round(api["startup_s"], 3), "runner_startup_s": round(startup - api["startup_s"], 3),
+    summary = {"api_startup_s": round(api["startup_s"], 3), "flow_start_s": round(started.get("flow", t0) - t0 - api["startup_s"], 3),
+               "runner_startup_s": round(started.get("t", t0) - started.get("flow", t0), 3),
                "submit_s": round(started.get("submitted", t_end) - started.get("t", t0), 3),
                "shutdown_s": round(t_end - started.get("collected", t_end), 3),  # the batch flow's end, the cluster's close
                **phase_summary(phases), "scene_subflow": subflow}  # fmt: skip

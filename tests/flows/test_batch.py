@@ -188,3 +188,28 @@ def test_the_batch_report_links_each_scene_report_relatively_and_shows_each_stat
     scene = Links()
     scene.feed(open(scene_page).read())
     assert scene.refs and all(os.path.isfile(os.path.join(os.path.dirname(scene_page), r)) for r in scene.refs)
+
+
+def test_with_scene_subflow_false_a_scene_is_one_prefect_task_without_a_flow_run_of_its_own(prefect_server, tmp_path):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowFilter, FlowFilterName
+
+    def runs(name):
+        with get_client(sync_client=True) as client:
+            return {r.id for r in client.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=[name])), limit=200)}
+
+    before = runs("reconstruct_scene"), runs("reconstruct_batch")
+    base = [*FAST, "dataset.num_frames=6", "batch.seeds=[0]", "batch.runner=threads", "runner.report=false"]
+    plain = run_batch(batch_cfg(tmp_path / "plain", *base, "batch.scene_subflow=false"))
+    assert runs("reconstruct_scene") == before[0] and len(runs("reconstruct_batch") - before[1]) == 1
+    subflow = run_batch(batch_cfg(tmp_path / "subflow", *base))
+    assert len(runs("reconstruct_scene") - before[0]) == 1
+
+    for result, flows in ((plain, False), (subflow, True)):
+        summary = json.load(open(os.path.join(result.folder, "batch.json")))
+        orchestration = summary["orchestration"]
+        assert orchestration["scene_subflow"] is flows and set(summary["phases"]) == {"room0000"}
+        assert (orchestration["flow_enter_s"] > 0) is flows and (orchestration["step_tasks_s"] != 0) is flows
+        assert orchestration["dispatch_s"] >= 0 and orchestration["collect_s"] >= 0
+    a, b = plain.rows[0], subflow.rows[0]
+    assert a["status"] == b["status"] == "ok" and a["ate_rmse_m"] == pytest.approx(b["ate_rmse_m"], rel=1e-9)

@@ -51,8 +51,9 @@ def test_a_dask_worker_killed_mid_scene_is_rescheduled_and_the_table_equals_an_u
             found = _partial_writer(store_dir, "tsdf")
             if found:
                 scene, partial, pid = found
-                workers = {p.pid for p in psutil.Process().children(recursive=True)}
-                assert pid in workers, f"{pid} is not a process of this test"  # a Dask worker of our LocalCluster
+                if pid not in {p.pid for p in psutil.Process().children(recursive=True)}:
+                    seen["not_ours"] = pid  # only a Dask worker of this test's LocalCluster is killed
+                    return
                 time.sleep(1.0)  # well inside the pause: the arrays are (being) written, nothing committed
                 seen.update(snapshot=_snapshot(store), scene=scene, partial=partial, pid=pid)
                 os.kill(pid, signal.SIGKILL)
@@ -63,7 +64,7 @@ def test_a_dask_worker_killed_mid_scene_is_rescheduled_and_the_table_equals_an_u
     killer.start()
     first = run_batch(cfg)
     killer.join(timeout=5)
-    assert "pid" in seen, "no tsdf writer was seen to kill"
+    assert "pid" in seen, f"no tsdf writer of this test was seen to kill: {seen}"
     assert not psutil.pid_exists(seen["pid"]) or psutil.Process(seen["pid"]).status() == psutil.STATUS_ZOMBIE
 
     # Dask reschedules the killed worker's task (distributed.scheduler.allowed-failures, 3 by default)
@@ -71,7 +72,7 @@ def test_a_dask_worker_killed_mid_scene_is_rescheduled_and_the_table_equals_an_u
     table = pd.read_parquet(os.path.join(first.folder, "scenes.parquet"))
     assert list(table.status) == ["ok"] * 3, dict(zip(table.scene, table.error))
 
-    # The killed scene's finished steps were reused; its tsdf was computed again, by another worker.
+    # The killed scene's finished steps were reused; its tsdf was computed again, by a live worker.
     row = table.set_index("scene").loc[seen["scene"]]
     assert row.cached_frames and row.cached_poses and not row.cached_tsdf
     # Nothing complete before the kill was rewritten; the killed writer's leftover was removed, never read.
