@@ -22,6 +22,10 @@ columns) pools the confusions over seeds too.
     .venv/bin/python benchmarks/ablation.py                     # 20 + 5 scenes, 3 seeds
     .venv/bin/python benchmarks/ablation.py --epochs 10 --seeds 0 1 2
 
+Training uses ``conf/train.yaml``'s ``train.augment`` (rotation, scale, colour jitter / drop,
+random view count; ``tasks.nn.training.Augment``), in folders ``<preset>-seed<s>-aug``;
+``--no-augment`` trains without it (folders ``<preset>-seed<s>``, those of earlier runs).
+
 Everything is cached in the store (scenes, network steps) and in ``--out`` (one training folder
 per variant and seed, resumed when present), so a rerun only recomputes what changed.
 """
@@ -29,6 +33,7 @@ per variant and seed, resumed when present), so a rerun only recomputes what cha
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -43,11 +48,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from flows.config import ROOT, compose  # noqa: E402
 from flows.reconstruct import reconstruct  # noqa: E402
 from flows.store import ArtifactStore  # noqa: E402
-from flows.train import build_samples, scene_config  # noqa: E402
+from flows.train import augment_params, build_samples, scene_config  # noqa: E402
 from tasks import semantic_metrics as sm  # noqa: E402
 from tasks.nn.checkpoints import save_checkpoint  # noqa: E402
 from tasks.nn.network_config import network_config  # noqa: E402
-from tasks.nn.training import TrainParams, train  # noqa: E402
+from tasks.nn.training import Augment, TrainParams, train  # noqa: E402
 
 MASKS = {"sp-raw": "raw", "sp-cons": "consistent", "sp-oracle": "oracle"}
 ORDER = ("3d", "sp-raw", "sp-cons", "sp-oracle", "labelfusion")
@@ -62,22 +67,28 @@ def parse_args(argv=None):
     p.add_argument("--epochs", type=int, default=60)
     p.add_argument("--num-views", type=int, default=5)
     p.add_argument("--overrides", nargs="*", default=[], help="extra config overrides for every scene")
+    p.add_argument("--no-augment", action="store_true",
+                   help="train without conf/train.yaml's train.augment (the runs before it)")
     p.add_argument("--out", default=os.path.join(ROOT, "outputs", "ablation"))
     return p.parse_args(argv)
 
 
 def train_variant(cfg, samples, preset: str, seed: int, args) -> str:
     """Train (or resume) one network; returns its checkpoint file."""
-    folder = os.path.join(args.out, f"{preset}-seed{seed}")
+    augment = Augment() if args.no_augment else augment_params(cfg.train.get("augment"))
+    # augmented runs get their own folders: a folder written without augmentation stays resumable
+    suffix = "" if augment == Augment() else "-aug"
+    folder = os.path.join(args.out, f"{preset}-seed{seed}{suffix}")
     path = os.path.join(folder, "model.pt")
     params = TrainParams(epochs=args.epochs, num_views=args.num_views, seed=seed,
                          lr=float(cfg.train.lr), momentum=float(cfg.train.momentum),
                          weight_decay=float(cfg.train.weight_decay), checkpoint_every=20,
-                         progress=False)
+                         progress=False, augment=augment)
     t0 = time.perf_counter()
     res = train(network_config(preset), samples, [], params, folder, resume=True)
     save_checkpoint(path, res.model, network_config(preset),
-                    {"train_seeds": list(args.train_seeds), "seed": seed, "epochs": args.epochs})
+                    {"train_seeds": list(args.train_seeds), "seed": seed, "epochs": args.epochs,
+                     "augment": dataclasses.asdict(augment)})
     print(f"  trained {preset} seed {seed}: final loss {res.metrics['train_loss'].iloc[-1]:.4f} "
           f"({time.perf_counter() - t0:.0f} s)", flush=True)
     return path

@@ -34,6 +34,21 @@ train:
   resume: true               # continue from checkpoint_dir/last.pt when it is there
   export: ${train.checkpoint_dir}/model.pt  # the model (tasks/nn/checkpoints.py format)
   progress: true
+  augment:                   # training-time augmentation (tasks/nn/training.py Augment), drawn from
+                             # the training generator (a resumed run stays bit-identical); evaluation
+                             # never augments. All zero / false: the run of the scenes as they are.
+                             # Defaults = the recipe of checkpoints/synthetic_small.pt (geometric
+                             # only; colour / view-count augmentation lowered val mIoU there, see
+                             # checkpoints/README.md).
+    rotate: true             # random angle about the vertical (z) axis: voxels (re-voxelised from
+                             # the mesh vertices) and the views' camera-to-world poses alike
+    scale: 0.1               # random scale in [1 - s, 1 + s] of the world (poses' translations and
+                             # depth with it; 0: off)
+    color_shift: 0.0         # per-channel colour translation, uniform in [-c, c] ([0, 1] units)
+    color_noise: 0.0         # per-voxel Gaussian colour noise (std)
+    color_drop: 0.0          # probability that a scene's colours are replaced by their mean
+                             # (geometry and the 2D branch must classify it)
+    random_view_count: false # views per scene uniform in 1..num_views (false: num_views)
 
 hydra:
   run:

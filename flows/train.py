@@ -27,7 +27,7 @@ from flows.steps import read_camera
 from flows.store import ArtifactStore
 from tasks.nn.network_config import NetworkConfig, network_config
 from tasks.nn.scene_inputs import point_targets, voxel_targets, voxelize_points
-from tasks.nn.training import Keyframes, SceneSample, TrainParams, TrainResult, train
+from tasks.nn.training import Augment, Keyframes, SceneSample, TrainParams, TrainResult, train
 
 log = logging.getLogger("semrecon")
 
@@ -50,15 +50,22 @@ def sample_from_artifacts(name: str, frames, poses, tsdf, network: NetworkConfig
     normals = tsdf["normals"][:] if network.minkunet.in_channels == 6 else None
     vox = voxelize_points(vertices, colors, network.sp_block.voxel_size, normals=normals,
                           origin=network.sp_block.origin)
-    targets = voxel_targets(vox, point_targets(vertices, frames["gt_vertices"][:],
-                                               frames["gt_vertex_labels"][:], target_distance_m))
+    ptargets = point_targets(vertices, frames["gt_vertices"][:], frames["gt_vertex_labels"][:],
+                             target_distance_m)
+    targets = voxel_targets(vox, ptargets)
+    # the points themselves, for geometric augmentation (rotate / scale, then voxelise again)
+    pfeats = np.asarray(colors, np.float64)
+    pfeats = (pfeats / 255.0 if np.asarray(colors).dtype == np.uint8 else pfeats) - 0.5
+    if normals is not None:
+        pfeats = np.concatenate([pfeats, np.asarray(normals, np.float64)], axis=1)
+    points = (np.asarray(vertices, np.float32), pfeats.astype(np.float32), ptargets)
     keys = [int(i) for i in poses["keyframes"][:]]
     labels = np.stack([frames["labels"][i] for i in keys]).astype(np.int64)
     keyframes = Keyframes(labels=labels, probabilities=(labels > 0).astype(np.float32),
                           poses=np.stack([poses["poses"][i] for i in keys]),
                           camera=read_camera(frames),
                           depth=np.stack([frames["depth"][i] for i in keys]))
-    return SceneSample(name, vox, targets, keyframes)
+    return SceneSample(name, vox, targets, keyframes, points=points)
 
 
 def build_samples(cfg: DictConfig, seeds, network: NetworkConfig, output_dir: str
@@ -82,11 +89,23 @@ def build_samples(cfg: DictConfig, seeds, network: NetworkConfig, output_dir: st
     return samples
 
 
+def augment_params(a: DictConfig | None) -> Augment:
+    """``train.augment`` as an ``Augment`` (absent: no augmentation)."""
+    if a is None:
+        return Augment()
+    return Augment(rotate=bool(a.get("rotate", False)), scale=float(a.get("scale", 0.0)),
+                   color_shift=float(a.get("color_shift", 0.0)),
+                   color_noise=float(a.get("color_noise", 0.0)),
+                   color_drop=float(a.get("color_drop", 0.0)),
+                   random_view_count=bool(a.get("random_view_count", False)))
+
+
 def train_params(t: DictConfig) -> TrainParams:
     return TrainParams(epochs=int(t.epochs), lr=float(t.lr), momentum=float(t.momentum),
                        weight_decay=float(t.weight_decay), num_views=int(t.num_views),
                        batch_scenes=int(t.batch_scenes), seed=int(t.seed),
-                       checkpoint_every=int(t.checkpoint_every), progress=bool(t.progress))
+                       checkpoint_every=int(t.checkpoint_every), progress=bool(t.progress),
+                       augment=augment_params(t.get("augment")))
 
 
 @dataclass

@@ -10,8 +10,8 @@ from tasks.camera import PinholeCamera
 from tasks.nn.network_config import network_config
 from tasks.nn.scene_inputs import IGNORE_INDEX, VoxelInput
 from tasks.nn.toy_scene import make_toy_scene
-from tasks.nn.training import (METRIC_COLUMNS, Keyframes, SceneSample, TrainParams, collate,
-                               train, voxel_confusion)
+from tasks.nn.training import (METRIC_COLUMNS, Augment, Keyframes, SceneSample, TrainParams,
+                               augment_sample, collate, train, voxel_confusion)
 
 ROOM = ((0.0, 0.0, 0.0), (2.4, 2.0, 2.2))  # ~3800 voxels: an iteration is ~0.1 s
 TINY = network_config("tiny")
@@ -122,3 +122,89 @@ def test_voxel_confusion_ignores_untargeted_voxels_and_counts_by_scannet_rules()
     conf = voxel_confusion(pred, target)
     assert conf.shape == (20, 21) and conf.sum() == 4  # the ignored voxel counts nowhere
     assert conf[0, 0] == 1 and conf[0, 1] == 1 and conf[1, 1] == 1 and conf[2, 2] == 1
+
+
+AUGMENT = Augment(rotate=True, scale=0.1, color_shift=0.1, color_noise=0.02, color_drop=0.5,
+                  random_view_count=True)
+
+
+def _seen_label_accuracy(sample, views):
+    """Share of targeted voxels (seen by a view) whose pixel label (first view that sees it) is
+    their target: rotation / scale must keep voxels and poses consistent."""
+    from tasks.nn.scene_inputs import nyu40_to_train_ids
+    from tasks.nn.sp_block import project_to_view, voxel_centres
+
+    sp = TINY.sp_block
+    coords = torch.as_tensor(sample.voxels.coords)
+    centres = voxel_centres(coords, 1, sp.voxel_size, sp.origin)
+    seen = torch.zeros(len(coords), dtype=torch.bool)
+    lab = torch.zeros(len(coords), dtype=torch.long)
+    K = views.intrinsics
+    for k in range(len(views)):
+        idx, cam = project_to_view(centres, views.poses[k], K[k], views.labels[k], views.depth[k],
+                                   sp.depth_tolerance * sp.voxel_size, sp.min_depth)
+        z = cam[:, 2]
+        u = (K[k, 0, 0] * cam[:, 0] / z + K[k, 0, 2]).round().long()
+        v = (K[k, 1, 1] * cam[:, 1] / z + K[k, 1, 2]).round().long()
+        new = ~seen[idx]
+        lab[idx[new]] = views.labels[k][v, u][new]
+        seen[idx] = True
+    t = torch.as_tensor(sample.targets)
+    tid = torch.as_tensor(nyu40_to_train_ids(lab.numpy()))
+    m = seen & (t >= 0)
+    return float((tid[m] == t[m]).float().mean()), float(m.float().mean())
+
+
+def test_augmentation_moves_voxels_and_views_together(scenes):
+    s = scenes[0]
+    views = s.keyframes.views(np.arange(len(s.keyframes)), TINY)
+    acc0, seen0 = _seen_label_accuracy(s, views)
+    geo = Augment(rotate=True, scale=0.1)
+    for seed in range(3):
+        a, av = augment_sample(s, views, geo, TINY, torch.Generator().manual_seed(seed))
+        assert not np.array_equal(a.voxels.coords, s.voxels.coords)  # it did move
+        acc, seen = _seen_label_accuracy(a, av)
+        assert acc > acc0 - 0.1 and seen > 0.5 * seen0, (acc0, acc, seen0, seen)
+        assert torch.allclose(av.poses[:, :3, :3].transpose(1, 2) @ av.poses[:, :3, :3],
+                              torch.eye(3, dtype=av.poses.dtype).expand(len(av), 3, 3), atol=1e-5)
+    # colour drop: one colour for the whole scene; inputs untouched
+    feats = s.voxels.feats.copy()
+    a, _ = augment_sample(s, views, Augment(color_drop=1.0), TINY, torch.Generator().manual_seed(0))
+    assert np.allclose(a.voxels.feats, a.voxels.feats[0]) and np.array_equal(s.voxels.feats, feats)
+
+
+def test_an_augmented_killed_run_resumes_bit_for_bit(scenes, tmp_path):
+    params = TrainParams(epochs=2, num_views=3, checkpoint_every=2, seed=5, progress=False,
+                         augment=AUGMENT)
+    whole = train(TINY, scenes, scenes[:1], params, str(tmp_path / "whole"), resume=False)
+    with pytest.raises(Kill):
+        train(TINY, scenes, scenes[:1], params, str(tmp_path / "cut"),
+              on_iteration=kill_after(1, 1))
+    resumed = train(TINY, scenes, scenes[:1], params, str(tmp_path / "cut"), resume=True)
+    for k, v in whole.model.state_dict().items():
+        assert torch.equal(v, resumed.model.state_dict()[k]), k
+    cols = [c for c in METRIC_COLUMNS if c != "seconds"]
+    pd.testing.assert_frame_equal(whole.metrics[cols], resumed.metrics[cols])
+    plain = train(TINY, scenes, scenes[:1], TrainParams(epochs=2, num_views=3, seed=5,
+                                                        progress=False), str(tmp_path / "plain"))
+    a, b = plain.model.state_dict(), whole.model.state_dict()
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # augmentation changed the run
+
+
+def test_the_train_config_documents_and_enables_each_augmentation():
+    from flows.config import compose
+    from flows.train import augment_params, train_params
+
+    cfg = compose(["runner.progress=false"], config_name="train")
+    aug = augment_params(cfg.train.augment)
+    assert set(cfg.train.augment) == {f.name for f in __import__("dataclasses").fields(Augment)}
+    assert aug == Augment(rotate=True, scale=0.1)  # the recipe of checkpoints/synthetic_small.pt
+    assert train_params(cfg.train).augment == aug
+    on = compose(["runner.progress=false", "train.augment.color_drop=0.5",
+                  "train.augment.random_view_count=true"], config_name="train")
+    assert augment_params(on.train.augment).colour and augment_params(on.train.augment).random_view_count
+    off = compose(["runner.progress=false", "train.augment.rotate=false", "train.augment.scale=0",
+                   "train.augment.color_shift=0", "train.augment.color_noise=0",
+                   "train.augment.color_drop=0", "train.augment.random_view_count=false"],
+                  config_name="train")
+    assert augment_params(off.train.augment) == Augment() == augment_params(None)
