@@ -18,8 +18,13 @@ Per frame:
    ``benchmarks/tracking.py`` measured them to cost time without a consistent accuracy gain.
    The initial guess is the constant-velocity prediction.
 3. Checks: a frame is lost when it has too little depth, too small an inlier share, too large a
-   residual, a degenerate Hessian (a flat wall leaves the translation along it free) or a result
-   too far from the prediction. A failed registration to the keyframe is retried against the
+   residual, a degenerate Hessian (a flat wall leaves the translation along it free), a result
+   too far from the prediction (``max_jump_*``; tighter, ``max_deviation_*``, once the velocity
+   was measured between two tracked frames) or too much of the frame in the keyframe's free
+   space (``max_free_space_share``: surfaces placed where the keyframe saw through to something
+   farther; this catches ICP sliding along a surface that maps onto itself, such as a sphere
+   orbited about its centre, where residual, inlier share and conditioning all look good). A
+   failed registration to the keyframe is retried against the
    previous frame (the nearest view); if that fails too, it is relocalised against the verified
    keyframes (``tasks.relocalisation``: ORB + RANSAC PnP, then ICP, both must agree); if that
    fails, the frame keeps the predicted pose, is flagged lost (never silently wrong) and
@@ -48,6 +53,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
 import numpy as np
+from numba import njit
 
 from tasks import icp_kernels as K
 from tasks.camera import PinholeCamera
@@ -60,7 +66,9 @@ from tasks.relocalisation import Features, RelocalisationParams
 from tasks import relocalisation as reloc
 from tasks.tracking import TrackingResult, rotation_deg
 
-VERSION = "2"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
+VERSION = "3"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
+# 3: old keyframes keep coarse pyramid levels only (relocalisation's ICP check runs on them);
+#    free-space and measured-velocity deviation checks (frames that slid along a symmetric surface)
 
 
 @dataclass(frozen=True)
@@ -92,6 +100,15 @@ class ICPParams:
     min_conditioning: float = 1e-5  # lost when min/max eigenvalue of the (depth-scaled) Hessian is below
     max_jump_m: float = 0.25  # lost when the estimate is this far from the constant-velocity prediction ...
     max_jump_deg: float = 20.0  # ... or rotated this much from it
+    # The same, tighter, once the velocity was measured between two tracked frames (300-frame
+    # benchmark rooms: at most 1.2 cm / 0.9 deg; a velocity reversed within one frame: 2.2 cm / 1.5 deg)
+    max_deviation_m: float = 0.03
+    max_deviation_deg: float = 3.0
+    # Lost when more of the source (level 1) than this lands in front of the reference surface ...
+    # (benchmark rooms: at most 0.5%; a frame slid along the sphere of tests/scenes.py: 10.7%)
+    max_free_space_share: float = 0.04
+    free_space_margin_m: float = 0.03  # ... by more than this (or free_space_margin_rel of the depth, the larger)
+    free_space_margin_rel: float = 0.03
     manhattan_weight: float = 0.0  # Manhattan rotation prior, relative to ICP's rotation information (0 = off)
     manhattan_angle_deg: float = 10.0  # normals within this angle of a Manhattan axis belong to it
     plane_weight: float = 0.0  # plane-to-plane (same / parallel / perpendicular) term vs ICP's information (0 = off)
@@ -160,6 +177,7 @@ class _Registration:
     conditioning: float
     ok: bool
     why: str = ""
+    free_space_share: float = 0.0  # source points seen in front of the reference surface (see _check)
 
 
 @dataclass
@@ -167,7 +185,14 @@ class Keyframe:
     """A keyframe of the tracker: the frame it is, its pose (camera-to-world), the keyframe its
     pose was measured against (``parent``; -1 when anchored on a lost frame's prediction) and
     whether its pose traces back to the first frame through verified registrations only. The
-    pyramid and features are kept only when loop closure or relocalisation needs them."""
+    pyramid and features are kept only when loop closure or relocalisation needs them: with loop
+    closure on, every keyframe's full pyramid (its ICP verification and information matrices use
+    them, after the last frame); with relocalisation only, the full pyramid of the current keyframe
+    and of the ``relocalisation.full_keyframes`` most recently made or used ones, and for older
+    verified keyframes their features and a compact pyramid (``compact_pyramid``: the finest level
+    dropped), at most ``relocalisation.max_keyframes`` of them when that is > 0. Unverified
+    keyframes (anchored on a lost frame) are never relocalisation targets and keep nothing once
+    they are not current."""
 
     frame: int
     pose: np.ndarray
@@ -175,6 +200,15 @@ class Keyframe:
     verified: bool
     pyramid: Optional[FramePyramid] = None
     features: Optional[Features] = None
+    last_used: int = -1  # frame index of its creation or last relocalisation (LRU of full pyramids)
+
+
+def compact_pyramid(pyr: FramePyramid) -> FramePyramid:
+    """The pyramid without its finest level (``levels[0]`` None, no finest depth): what an old
+    keyframe keeps for relocalisation's ICP check (``ICPTracker.register`` then stops at level 1)."""
+    if pyr.levels[0] is None or len(pyr.levels) < 2:
+        return pyr
+    return FramePyramid([None] + pyr.levels[1:], pyr.valid_share, None, pyr.edge_rel_diff, None)
 
 
 class ICPTracker:
@@ -192,6 +226,8 @@ class ICPTracker:
         self.prev_pose: Optional[np.ndarray] = None
         self.velocity = np.eye(4)  # last frame-to-frame motion, in the previous camera's frame
         self.gap = 1  # frames since the last tracked one (constant velocity per frame index)
+        self.velocity_measured = False  # velocity from two consecutive tracked frames (tight jump check)
+        self.prev_relocalised = False
         self.num_keyframes = 0
         self.prev: Optional[FramePyramid] = None  # the last frame with depth, and whether it was lost
         self.prev_lost = False
@@ -226,12 +262,15 @@ class ICPTracker:
     ) -> _Registration:
         """Source -> reference transform by coarse-to-fine Gauss-Newton from ``T_init``; with the
         reference's rotation ``R_wr`` and a Manhattan frame known, the finest level adds the
-        Manhattan rotation prior."""
+        Manhattan rotation prior. A compact reference (``compact_pyramid``) stops at level 1:
+        the statistics are then those of level 1."""
         p = self.params
         clusters = None
         T = T_init.copy()
         n = p.pyramid_levels
-        ref.with_finest_normals()
+        finest = 1 if ref.levels[0] is None else 0
+        if finest == 0:
+            ref.with_finest_normals()
         stats = None
         Hm = None
         src_planes = ref_planes = None
@@ -240,7 +279,7 @@ class ICPTracker:
                 if pyr.planes is None:
                     pyr.planes = extract_planes(pyr.levels[-1].V, pyr.levels[-1].N, p.plane_angle_deg)
             src_planes, ref_planes = src.planes, ref.planes
-        for li in range(n - 1, -1, -1):  # coarse (index n-1) to fine (0)
+        for li in range(n - 1, finest - 1, -1):  # coarse (index n-1) to fine (0, or 1 on a compact reference)
             k = n - 1 - li  # index into the coarse-to-fine parameter tuples
             s, r = src.levels[li], ref.levels[li]
             # The source's finest normals (only for the normal-agreement gate) come from the next
@@ -306,15 +345,23 @@ class ICPTracker:
         rms = float(math.sqrt(stats[4] / max(stats[1], 1.0)))
         # Conditioning of the finest Hessian with rotations scaled by the mean depth (so both
         # blocks are in metres): a flat wall leaves three directions nearly free.
-        zm = float(np.mean(src.levels[0].V[..., 2][src.levels[0].V[..., 2] > 0])) if stats[3] > 0 else 1.0
+        zs = src.levels[finest].V[..., 2]
+        zm = float(np.mean(zs[zs > 0])) if stats[3] > 0 else 1.0
         D = np.array([1.0, 1.0, 1.0, 1.0 / zm, 1.0 / zm, 1.0 / zm])
         ev = np.linalg.eigvalsh(Hm * np.outer(D, D))
         cond = float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
-        return _Registration(T, inlier_share, overlap, rms, cond, bool(np.all(np.isfinite(T))))
+        lv = min(max(finest, 1), n - 1)  # level 1 (160x120 for 640x480 input): cheap and enough
+        fs = _free_space_share(src.levels[lv].V, ref.levels[lv].V, ref.levels[lv].fx, ref.levels[lv].fy,
+                               ref.levels[lv].cx, ref.levels[lv].cy, T, float(p.free_space_margin_m),
+                               float(p.free_space_margin_rel))
+        return _Registration(T, inlier_share, overlap, rms, cond, bool(np.all(np.isfinite(T))), "", fs)
 
     # ------------------------------------------------------------------ tracking
-    def _check(self, reg: _Registration, base_pose: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, str]:
-        """(pose, why it is lost or "") of a registration to a frame at ``base_pose``."""
+    def _check(
+        self, reg: _Registration, base_pose: np.ndarray, predicted: np.ndarray, tight: bool = False
+    ) -> tuple[np.ndarray, str]:
+        """(pose, why it is lost or "") of a registration to a frame at ``base_pose``; ``tight``:
+        the prediction comes from a measured velocity over one frame (``max_deviation_*``)."""
         p = self.params
         pose = base_pose @ reg.T
         d = _inv(predicted) @ pose
@@ -328,6 +375,17 @@ class ICPTracker:
             return pose, f"degenerate geometry (conditioning {reg.conditioning:.1e} < {p.min_conditioning:.0e})"
         if np.linalg.norm(d[:3, 3]) > p.max_jump_m or rotation_deg(d) > p.max_jump_deg:
             return pose, f"jump of {np.linalg.norm(d[:3, 3]):.2f} m / {rotation_deg(d):.1f} deg from the prediction"
+        if tight and (np.linalg.norm(d[:3, 3]) > p.max_deviation_m or rotation_deg(d) > p.max_deviation_deg):
+            # A camera does not change its velocity by this much in one frame; ICP slid along a
+            # weakly constrained direction (a sphere orbited about its centre).
+            return pose, (f"deviation of {np.linalg.norm(d[:3, 3]):.2f} m / {rotation_deg(d):.1f} deg from the "
+                          "measured constant-velocity prediction")
+        if reg.free_space_share > p.max_free_space_share:
+            # A surface that slides onto itself (a sphere orbited about its centre, a cylinder, a
+            # corridor) keeps the point-to-plane residual, the inlier share and the Hessian good
+            # at a wrong pose; what gives it away is the rest of the view: the source then puts
+            # surfaces where the reference camera saw through to something farther away.
+            return pose, f"{reg.free_space_share:.1%} of the frame lands in the keyframe's free space"
         return pose, ""
 
     def _find_manhattan(self, frame: FramePyramid, pose: np.ndarray) -> None:
@@ -345,7 +403,7 @@ class ICPTracker:
         self.num_keyframes += 1
         self.keyframe_reasons[why] = self.keyframe_reasons.get(why, 0) + 1
         verified = parent < 0 and not self.keyframes or parent >= 0 and self.keyframes[parent].verified
-        kf = Keyframe(self.frame_index, pose, parent, verified)
+        kf = Keyframe(self.frame_index, pose, parent, verified, last_used=self.frame_index)
         if self._keep:
             kf.pyramid = frame.with_finest_normals() if self.params.loop_closure.enabled else frame
             if self.params.relocalisation.enabled and color is not None and verified:
@@ -353,6 +411,44 @@ class ICPTracker:
                                                       self.params.depth_min_m, self.params.depth_max_m)
         self.keyframes.append(kf)
         self.anchor = len(self.keyframes) - 1
+        self._trim_keyframes()
+
+    def _trim_keyframes(self) -> None:
+        """Bound the keyframe memory (see ``Keyframe``); nothing is dropped with loop closure on."""
+        rp = self.params.relocalisation
+        if self.params.loop_closure.enabled:
+            return
+        old = [k for k in range(len(self.keyframes)) if k != self.anchor and self.keyframes[k].pyramid is not None]
+        for k in old:
+            if self.keyframes[k].features is None:  # never a relocalisation target
+                self.keyframes[k].pyramid = None
+        old = [k for k in old if self.keyframes[k].features is not None]
+        old.sort(key=lambda k: -self.keyframes[k].last_used)
+        for k in old[max(rp.full_keyframes, 0):]:
+            self.keyframes[k].pyramid = compact_pyramid(self.keyframes[k].pyramid)
+        if rp.max_keyframes > 0:
+            kept = [k for k, kf in enumerate(self.keyframes) if kf.features is not None]
+            while len(kept) > rp.max_keyframes:
+                drop = self._most_redundant([k for k in kept if k != self.anchor], kept)
+                self.keyframes[drop].features = self.keyframes[drop].pyramid = None
+                kept.remove(drop)
+
+    def _most_redundant(self, candidates: list[int], kept: list[int]) -> int:
+        """Of ``candidates``, the keyframe nearest to another kept one (distance: translation
+        over ``keyframe_translation_m`` plus rotation over ``keyframe_rotation_deg``); the older
+        of the two goes."""
+        p = self.params
+        best, drop = float("inf"), candidates[0]
+        for a in candidates:
+            for b in kept:
+                if b == a:
+                    continue
+                d = _inv(self.keyframes[a].pose) @ self.keyframes[b].pose
+                dist = np.linalg.norm(d[:3, 3]) / p.keyframe_translation_m + rotation_deg(d) / p.keyframe_rotation_deg
+                older = a if self.keyframes[a].last_used <= self.keyframes[b].last_used or b not in candidates else b
+                if dist < best:
+                    best, drop = dist, older
+        return drop
 
     def _relocalise(self, frame: FramePyramid, color: Optional[np.ndarray]) -> Optional[tuple[np.ndarray, int, str]]:
         """(pose, keyframe index, note) of a lost frame by ORB + PnP against the verified keyframes,
@@ -378,7 +474,10 @@ class ICPTracker:
             if why or np.linalg.norm(d[:3, 3]) > rp.max_icp_disagreement_m or rotation_deg(d) > rp.max_icp_disagreement_deg:
                 continue
             self.last_registration = reg
-            return kf.pose @ reg.T, k, f"{inliers} PnP inliers of {len(matches)} matches, keyframe of frame {kf.frame}"
+            kf.last_used = self.frame_index
+            level = " (its coarse levels)" if kf.pyramid.levels[0] is None else ""
+            note = f"{inliers} PnP inliers of {len(matches)} matches, keyframe of frame {kf.frame}{level}"
+            return kf.pose @ reg.T, k, note
         return None
 
     def track(self, color: Optional[np.ndarray], depth: np.ndarray) -> tuple[np.ndarray, bool, float, str]:
@@ -413,12 +512,13 @@ class ICPTracker:
         reg = self.last_registration = self.register(
             frame, self.ref, _inv(self.ref_pose) @ predicted, self.ref_pose[:3, :3]
         )
-        pose, why = self._check(reg, self.ref_pose, predicted)
+        tight = self.velocity_measured and self.gap == 1
+        pose, why = self._check(reg, self.ref_pose, predicted, tight)
         kf_why = ""
         if why and self.prev is not None and self.prev is not self.ref and not self.prev_lost:
             # The keyframe may be too far by now: the previous frame is the nearest view.
             reg2 = self.register(frame, self.prev, _inv(self.prev_pose) @ predicted, self.prev_pose[:3, :3])
-            pose2, why2 = self._check(reg2, self.prev_pose, predicted)
+            pose2, why2 = self._check(reg2, self.prev_pose, predicted, tight)
             if not why2:
                 reg, pose, why, kf_why = reg2, pose2, "", "fallback"
                 self.last_registration = reg2
@@ -430,15 +530,19 @@ class ICPTracker:
                 self._new_keyframe(frame, color, depth, pose, "relocalised", k)
                 self.prev_pose, self.gap, self.prev, self.prev_lost = pose, 1, frame, False
                 self.relocalised, self.num_relocalised = True, self.num_relocalised + 1
+                self.prev_relocalised = True
                 return pose, False, self.last_registration.inlier_share, f"relocalised ({note}) after: {why}"
         if why:
             # Lost: keep the prediction (flagged, never silently wrong) and re-anchor on this
             # frame, so tracking goes on from here; the velocity of the last good frame is kept.
             self._new_keyframe(frame, color, depth, predicted, "lost", -1)
             self.prev_pose, self.gap, self.prev, self.prev_lost = predicted, 1, frame, True
+            self.velocity_measured = False
             return predicted, True, reg.inlier_share, why
         if self.gap == 1:  # after skipped frames the last velocity is kept
             self.velocity = _inv(self.prev_pose) @ pose
+            self.velocity_measured = not self.prev_lost and not self.prev_relocalised
+        self.prev_relocalised = False
         rel = _inv(self.ref_pose) @ pose
         kf_why = kf_why or (
             "translation" if np.linalg.norm(rel[:3, 3]) > p.keyframe_translation_m
@@ -460,6 +564,39 @@ class ICPTracker:
 
 class _NoStart(Exception):
     pass
+
+
+@njit(**K.OPTS)
+def _free_space_share(Vs, Vr, fx, fy, cx, cy, T, margin, rel):
+    """Share of the source points (vertex map ``Vs``, moved by ``T`` into the reference camera)
+    that land on a reference pixel with depth and lie in front of that surface by more than
+    max(margin, rel * z): points where the reference camera saw free space. Disocclusions put
+    source points behind the reference surface, not in front, so a right pose has almost none."""
+    h, w = Vr.shape[0], Vr.shape[1]
+    bad = 0
+    total = 0
+    for v in range(Vs.shape[0]):
+        for u in range(Vs.shape[1]):
+            z = Vs[v, u, 2]
+            if z <= 0.0:
+                continue
+            x, y = Vs[v, u, 0], Vs[v, u, 1]
+            qx = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+            qy = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+            qz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+            if qz <= 1e-6:
+                continue
+            ur = int(math.floor(fx * qx / qz + cx + 0.5))
+            vr = int(math.floor(fy * qy / qz + cy + 0.5))
+            if ur < 0 or ur >= w or vr < 0 or vr >= h:
+                continue
+            zr = Vr[vr, ur, 2]
+            if zr <= 0.0:
+                continue
+            total += 1
+            if qz < zr - max(margin, rel * zr):
+                bad += 1
+    return bad / total if total > 0 else 0.0
 
 
 @dataclass

@@ -33,6 +33,12 @@ class RelocalisationParams:
     min_inlier_ratio: float = 0.3  # PnP inliers / matches needed
     max_icp_disagreement_m: float = 0.05  # PnP and its ICP refinement must agree this well ...
     max_icp_disagreement_deg: float = 3.0  # ... in translation and rotation
+    # Keyframe memory (tasks.icp_tracker): besides the current keyframe, the full pyramid (~2.7 MB
+    # at 320x240) is kept for this many most recently made or used keyframes; older ones keep only
+    # their features and the coarser pyramid levels (~0.6 MB: 160x120 and 80x60 vertex/normal maps),
+    # against which relocalisation's ICP check runs.
+    full_keyframes: int = 2
+    max_keyframes: int = 0  # relocalisation targets kept at most (0: all); over it the most redundant goes
 
 
 @dataclass

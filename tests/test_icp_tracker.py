@@ -244,3 +244,29 @@ def test_manhattan_frame_of_the_box_room(scene, sequence):
     res = run(frames, ICPParams(manhattan_weight=0.01))
     err = relative_errors(res.poses, gt)
     assert not res.lost.any() and err[:, 0].max() < 0.005 and err[:, 1].max() < 0.5
+
+
+def fast_orbit(n, step_deg=6.6, radius=0.87):
+    """~10 cm and 6.6 deg per frame around the sphere, looking at its centre: the sphere slides onto
+    itself, only the walls behind it pin the rotation about its centre."""
+    c = np.array([0.5, 0.3, 0.2])
+    return np.stack([look_at(c + radius * np.array([np.cos(a), 0.15, np.sin(a)]), c)
+                     for a in np.radians(step_deg) * np.arange(n)])
+
+
+def test_fast_orbit_around_the_sphere_is_not_silently_wrong(scene):
+    from tests.test_relocalisation import render  # ORB needs the blocky texture
+
+    gt = fast_orbit(10)
+    frames = [render(scene, T) for T in gt]
+    # Without the free-space and deviation checks the tracker slid along the sphere from frame 1
+    # on (the first step starts from a zero velocity) and no check flagged it.
+    off = run(frames, ICPParams(max_free_space_share=1.0, max_deviation_m=1e9, max_deviation_deg=1e9))
+    err_off = relative_errors(off.poses, gt)
+    assert not off.lost.any() and err_off[:, 0].max() > 0.05, (err_off, off.notes)
+    res = run(frames)
+    assert res.lost.any() or res.relocalised.any(), res.notes
+    assert any("free space" in n for n in res.notes), res.notes
+    err = relative_errors(res.poses, gt)
+    good = ~res.lost
+    assert err[good, 0].max() < 0.01 and err[good, 1].max() < 1.0, (err, res.notes)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tasks import relocalisation as R
-from tasks.icp_tracker import ICPParams, track_icp
+from tasks.icp_tracker import ICPParams, ICPTracker, track_icp
 from tasks.trajectory_metrics import absolute_trajectory_error
 from tests.scenes import box_room_scene, look_at, render_depth
 from tests.test_icp_tracker import CAM, relative_errors
@@ -88,3 +88,31 @@ def test_a_view_no_keyframe_saw_stays_lost(scene):
     err = relative_errors(res.poses, gt_jump)
     good = ~res.lost
     assert err[good, 0].max() < 0.005 and err[good, 1].max() < 0.5, (err[good], res.notes)
+
+
+def test_old_keyframes_keep_compact_pyramids_and_still_relocalise(scene):
+    gt = path()
+    keep = np.r_[0:15, 2:10]  # back to the start: frame 15 is where frame 2 was, near the first keyframe
+    frames = [render(scene, T) for T in gt[keep]]
+    params = ICPParams(relocalisation={"full_keyframes": 0})
+    tracker = ICPTracker(CAM, params)
+    out = [tracker.track(c, d) for c, d in frames]
+    assert out[15][3].startswith("relocalised") and "coarse levels" in out[15][3], out[15][3]
+    assert not any(lost for _, lost, _, _ in out)
+    for k, kf in enumerate(tracker.keyframes):
+        if k != tracker.anchor:  # only the current keyframe keeps its finest level
+            assert kf.pyramid is None or kf.pyramid.levels[0] is None
+    poses = np.stack([pose for pose, *_ in out])
+    err = relative_errors(poses, gt[keep])
+    assert err[:, 0].max() < 0.005 and err[:, 1].max() < 0.5, err.max(0)
+
+
+def test_keyframe_cap(scene):
+    gt = path()
+    frames = [render(scene, T) for T in gt]
+    tracker = ICPTracker(CAM, ICPParams(relocalisation={"max_keyframes": 2}))
+    for c, d in frames:
+        tracker.track(c, d)
+    assert len(tracker.keyframes) > 2
+    assert sum(kf.features is not None for kf in tracker.keyframes) == 2
+    assert tracker.keyframes[tracker.anchor].features is not None  # the current one stays
