@@ -34,6 +34,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from tasks.tracking import rotation_deg
+
 VERSION = "1"
 
 
@@ -74,10 +76,6 @@ def _inv(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = T[:3, :3].T
     out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
     return out
-
-
-def _angle_deg(R: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def candidate_pairs(poses: np.ndarray, params: LoopClosureParams) -> list[tuple[int, int]]:
@@ -137,8 +135,8 @@ def verify_loop(
     if reg.conditioning < params.min_conditioning:
         return None, f"conditioning {reg.conditioning:.1e}"
     d = _inv(T_init) @ reg.T
-    if np.linalg.norm(d[:3, 3]) > params.max_correction_m or _angle_deg(d[:3, :3]) > params.max_correction_deg:
-        return None, f"correction {np.linalg.norm(d[:3, 3]):.2f} m / {_angle_deg(d[:3, :3]):.1f} deg"
+    if np.linalg.norm(d[:3, 3]) > params.max_correction_m or rotation_deg(d) > params.max_correction_deg:
+        return None, f"correction {np.linalg.norm(d[:3, 3]):.2f} m / {rotation_deg(d):.1f} deg"
     return reg.T, ""
 
 

@@ -19,14 +19,6 @@ from tasks.nn.toy_scene import look_at, make_toy_scene
 ROOM = ((0.0, 0.0, 0.0), (3.0, 2.5, 2.5))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One intra-op thread: these tensors are small, and on shared cores a second thread's
-    barrier waits cost far more than it gains."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

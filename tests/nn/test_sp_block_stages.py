@@ -10,13 +10,6 @@ from tasks.nn.sparse import SparseTensor
 from tasks.nn.toy_scene import make_toy_scene
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One intra-op thread: on shared cores a second thread's barrier waits cost more than it gains."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -17,13 +17,6 @@ ROOM = ((0.0, 0.0, 0.0), (2.4, 2.0, 2.2))  # ~3800 voxels: an iteration is ~0.1 
 TINY = network_config("tiny")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One intra-op thread (small tensors on shared cores; also what makes runs comparable)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def toy_sample(seed: int, num_views: int = 4) -> SceneSample:
