@@ -34,9 +34,13 @@ detection ids), its depth, camera-to-world pose and camera. :meth:`SemanticObjec
      The segment then takes the object's class when the object is surer than the view
      (p_a > p~_j), keeps its own otherwise. Without a candidate a segment with p~_j >
      ``t_create`` starts an object. Confident same-class views reconfirm (weight up).
+   A detection R* dropped (fewer than ``min_segment_px`` valid-depth pixels left) is, with
+   ``unsupported="detection"`` (default), associated and fused through its R_rgb pixels with
+   valid depth instead; ``"drop"`` (the paper) leaves it out of the map with its own class;
 6. output on the detection's pixels: R* only (``support="filtered"``, the paper's masks) or the
    whole R_rgb mask of each detection (``"detection"``: R_d decides which pixels are trusted for
-   the map, not which pixels get a label); detections R* dropped keep their own class.
+   the map, not which pixels get a label); detections R* dropped keep their own class
+   unless ``unsupported="detection"`` brought them to the map.
    ``fill_from_map`` also labels unlabelled pixels inside a confident object's o_i^rp.
 
 :meth:`relabel` (``propagate(..., final_pass=True)``) runs the association again against the
@@ -62,7 +66,7 @@ from tasks.semantic_objects import (ConsistentMasks, MapObject, PropagationParam
                                     pixel_voxel_keys, unpack_keys)
 from tasks.view_quality import partial_view_scores
 
-VERSION = "1"
+VERSION = "2"
 
 
 @dataclass
@@ -111,6 +115,8 @@ class SemanticObjectMap:
             eff = scores * (1.0 - P.view_discount * qq)
         keys = pixel_voxel_keys(depth, pose, camera, P)
         valid = keys >= 0
+        if P.unsupported == "detection" and raw is not None:
+            inst = self._with_unsupported(inst, np.asarray(raw.instance_map), valid, n)
         uniq, inv = np.unique(keys[valid], return_inverse=True)
         pix_u = np.full(keys.shape, -1, np.int64)
         pix_u[valid] = inv
@@ -140,10 +146,25 @@ class SemanticObjectMap:
             ref = np.where(seg_known >= P.min_known_share * seg_area, seg_known, seg_area)
         with np.errstate(invalid="ignore", divide="ignore"):
             iou = np.nan_to_num(inter / (rp_area[:, None] + ref[None, :] - inter))
-        paint, pmap = inst, np.asarray(seg.probability_map, np.float32)
+        paint, pmap = np.asarray(seg.instance_map), np.asarray(seg.probability_map, np.float32)
         if P.support == "detection" and raw is not None:
             paint, pmap = np.asarray(raw.instance_map), np.asarray(raw.probability_map, np.float32)
         return _View(inst, classes, scores, eff, keys, ids, hit, pix_u, seg_area, seg_total, inter, iou, paint, pmap)
+
+    def _with_unsupported(self, inst, raw_inst, valid, n):
+        """R* plus, for each detection of which R* kept fewer than ``min_segment_px`` valid-depth
+        pixels, that detection's R_rgb pixels with valid depth (``unsupported="detection"``)."""
+        P = self.params
+        area = np.bincount(np.where(valid, inst, 0).ravel(), minlength=n)[:n]
+        raw_area = np.bincount(np.where(valid, raw_inst, 0).ravel(), minlength=n)[:n]
+        weak = np.flatnonzero((area < P.min_segment_px) & (raw_area >= P.min_segment_px))
+        weak = weak[weak > 0]
+        if not weak.size:
+            return inst
+        take = np.isin(raw_inst, weak) & valid
+        out = np.where(np.isin(inst, weak), 0, inst)
+        out[take] = raw_inst[take]
+        return out.astype(inst.dtype)
 
     def _render(self, v: _View, out_cls, out_id, out_p, stats) -> ConsistentMasks:
         labels = out_cls[v.paint].astype(np.uint16)

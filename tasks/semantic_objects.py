@@ -10,7 +10,7 @@ import numpy as np
 from tasks.camera import PinholeCamera
 from tasks.view_quality import ViewQualityParams
 
-VERSION = "1"
+VERSION = "2"
 
 _OFF = 1 << 20  # voxel keys pack (ix, iy, iz) + 2^20 in 21 bits each (+-52 km at 5 cm)
 
@@ -23,10 +23,16 @@ class PropagationParams:
     0.1, capped at 1.5. ``prob_gain`` 0.5 (paper rule): a reconfirmation halves 1 - p.
     ``min_segment_px`` (20): smaller segments (valid-depth pixels in R*) never touch the map.
     The defaults of ``rule`` ("evidence"), ``view_discount`` (1), ``iou_domain`` ("known"),
-    ``support`` ("detection"), ``stuff_classes`` and ``t_create`` (0.3) are the tuning on the
-    synthetic benchmark (``benchmarks/masks.py``, simulated segmenter v1 at its default
-    strength; see its printout); ``PropagationParams.paper()`` gives the paper's rules as
-    written (fixed classes, raw probabilities, plain IoU, masks on R*).
+    ``support`` ("detection"), ``unsupported`` ("detection"), ``stuff_classes`` and
+    ``t_create`` (0.2) are the tuning on the synthetic benchmark (``benchmarks/masks.py``,
+    seeds 100-104, simulated segmenter v1 at its default strength; see its printout).
+    ``unsupported="detection"``: a detection that R* keeps fewer than ``min_segment_px``
+    valid-depth pixels of (no geometric support: glass panes, thin chair legs, noisy depth)
+    reaches the map through its R_rgb pixels with valid depth instead of being left out with
+    its own class ("drop", the paper); with it, ``t_create`` 0.3 -> 0.2 lets objects seen only
+    in partial views (a window the camera never sees whole) start from their best view.
+    ``PropagationParams.paper()`` gives the paper's rules as written (fixed classes, raw
+    probabilities, plain IoU, masks on R*, unsupported detections dropped).
     """
 
     voxel_size_m: float = 0.05
@@ -40,7 +46,7 @@ class PropagationParams:
     prob_gain: float = 0.5
     min_segment_px: int = 20
     rule: str = "evidence"  # "paper" | "evidence"
-    t_create: float = 0.3  # rule "evidence": p~ needed to start an object
+    t_create: float = 0.2  # rule "evidence": p~ needed to start an object
     num_classes: int = 20  # rule "evidence": C of the likelihood
     merge_duplicates: bool = True
     view_discount: float = 1.0
@@ -54,6 +60,7 @@ class PropagationParams:
     extend_on_correction: bool = False  # rule "paper"
     min_observations: int = 2  # final pass
     t_contain: float = 0.6  # final pass
+    unsupported: str = "detection"  # "drop" (paper) | "detection"
     min_depth_m: float = 0.1
     max_depth_m: float = 0.0  # 0 = no upper limit
 
@@ -65,14 +72,15 @@ class PropagationParams:
         if not 0 < self.prob_gain <= 1 or self.weight_up < 0 or self.weight_down < 0:
             raise ValueError("need 0 < prob_gain <= 1 and non-negative weight steps")
         for name, allowed in (("rule", ("paper", "evidence")), ("iou_domain", ("all", "known")),
-                              ("support", ("filtered", "detection"))):
+                              ("support", ("filtered", "detection")), ("unsupported", ("drop", "detection"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
 
     @classmethod
     def paper(cls, **overrides) -> "PropagationParams":
         """The paper's rules as written: fixed classes, raw probabilities, plain IoU, R* output."""
-        kw = dict(rule="paper", view_discount=0.0, iou_domain="all", support="filtered", t_create=0.9)
+        kw = dict(rule="paper", view_discount=0.0, iou_domain="all", support="filtered", t_create=0.9,
+                  unsupported="drop")
         kw.update(overrides)
         return cls(**kw)
 

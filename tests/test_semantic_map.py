@@ -150,3 +150,49 @@ def test_propagation_gives_the_same_masks_without_ground_truth():
     for x, y, z in zip(a, b, c):
         for k in ("labels", "instances", "probability"):
             assert np.array_equal(getattr(x, k), getattr(y, k)) and np.array_equal(getattr(x, k), getattr(z, k))
+
+
+def _dropped(seg):
+    """R* of ``seg`` with every detection dropped (no geometric support), table kept."""
+    return dataclasses.replace(seg, instance_map=np.zeros_like(seg.instance_map),
+                               probability_map=np.zeros_like(seg.probability_map))
+
+
+@pytest.mark.parametrize("unsupported", ["drop", "detection"])
+def test_a_detection_without_geometric_support_reaches_the_map_only_through_its_raw_pixels(unsupported):
+    """A full confident view makes a sofa object; a later partial view says chair but R* dropped
+    it (no R_d support, e.g. a glass pane). ``"drop"`` (the paper) leaves it out of the map with
+    its own class; ``"detection"`` associates its R_rgb pixels with valid depth and corrects it."""
+    params = dataclasses.replace(PropagationParams(), unsupported=unsupported)
+    m = SemanticObjectMap(params)
+    m.update(_seg([FULL + (L["sofa"], 0.95)]), DEPTH, _pose(), CAM)
+    raw = _seg([PARTIAL + (L["chair"], 0.8)])
+    out = m.update(_dropped(raw), DEPTH, _pose(SHIFT), CAM, raw=raw)
+    v0, v1, u0, u1 = PARTIAL
+    if unsupported == "drop":
+        assert np.all(out.labels[v0:v1, u0:u1] == L["chair"]) and out.stats["segments"] == 0
+    else:
+        assert np.all(out.labels[v0:v1, u0:u1] == L["sofa"]) and out.stats["corrected"] == 1
+    # without depth under it, the raw mask gives the map nothing either way
+    d = DEPTH.copy()
+    d[v0:v1, u0:u1] = 0
+    out = m.update(_dropped(raw), d, _pose(SHIFT), CAM, raw=raw)
+    assert np.all(out.labels[v0:v1, u0:u1] == L["chair"]) and out.stats["segments"] == 0
+
+
+def test_an_object_seen_only_in_partial_views_starts_from_a_detection_without_geometric_support():
+    """Nothing in the map: a dropped detection with p~ > t_create starts an object (default
+    rules) that a later R*-supported view of another class with lower probability is corrected by."""
+    m = SemanticObjectMap(PropagationParams(view_discount=0.0))
+    raw = _seg([FULL + (L["window"], 0.75)])
+    first = m.update(_dropped(raw), DEPTH, _pose(), CAM, raw=raw)
+    assert first.stats["created"] == 1 and next(iter(m.objects.values())).label == L["window"]
+    assert SemanticObjectMap(PropagationParams.paper()).update(_dropped(raw), DEPTH, _pose(), CAM, raw=raw).stats["created"] == 0
+
+
+def test_paper_rules_stay_the_papers():
+    P = PropagationParams.paper()
+    assert (P.t_iou, P.t_p1, P.t_p2, P.rule, P.unsupported, P.support, P.view_discount) == (
+        0.4, 0.9, 0.7, "paper", "drop", "filtered", 0.0)
+    d = PropagationParams()
+    assert (d.t_iou, d.t_p1, d.t_p2, d.unsupported, d.t_create) == (0.4, 0.9, 0.7, "detection", 0.2)

@@ -6,6 +6,9 @@ t_p1: 0.9
 t_p2: 0.7
 voxel_size_m: 0.05
 rule: evidence         # evidence (tuned) | paper (the rules as written)
+unsupported: detection # detection (tuned): detections R* drops reach the map through their R_rgb
+                       #   pixels with valid depth | drop (the paper: they keep their own class)
+t_create: 0.2          # rule evidence: discounted probability that starts an object (tuned)
 final_pass: true       # relabel every keyframe with the finished map (offline use)
 geometric:
   normal_smoothing_px: 3  # the module default 0 keeps ~11 % of pixels on noisy 320x240 depth
