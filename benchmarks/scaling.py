@@ -29,6 +29,7 @@ same run. Then one longer scene (default 200 frames) through Prefect, sequential
 share of a realistic run, start-up aside. The machine's 2 cores are shared: figures are noisy.
 
     .venv/bin/python benchmarks/scaling.py --scenes 4 --frames 30 --workers 1 2 --single-frames 200 --subflow both
+    .venv/bin/python benchmarks/scaling.py --scenes 0 --single-frames 200 --subflow true   # the long scene only
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ def measure(tmp: str, name: str, frames: int, size: tuple[int, int], seeds: list
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", type=int, default=4)
+    ap.add_argument("--scenes", type=int, default=4, help="0: only the long scene (--single-frames)")
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--size", type=int, nargs=2, default=(160, 120))
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
@@ -84,8 +85,12 @@ def main() -> None:
     subflows = {"both": [True, False], "true": [True], "false": [False]}[args.subflow]
     out = []
     with tempfile.TemporaryDirectory(prefix="semrecon-scaling-") as tmp:
-        out.append(measure(tmp, "plain calls", args.frames, args.size, seeds, ["runner.orchestrator=none", "batch.runner=sequential"]))
-        for w in args.workers:
+        if seeds:  # --scenes 0: the long scene only
+            out.append(measure(tmp, "plain calls", args.frames, args.size, seeds, ["runner.orchestrator=none", "batch.runner=sequential"]))
+        else:  # the step stack's first use in this process (imports, numba kernels, writers), not reported: as the
+            # batch settings before it do otherwise, so that the long scene's overhead does not hold one-off costs
+            measure(tmp, "warm-up", 4, tuple(args.single_size), [0], ["runner.orchestrator=none", "batch.runner=sequential"])
+        for w in args.workers if seeds else []:
             for sub in subflows:
                 out.append(measure(tmp, f"prefect {args.runner} x{w}{'' if sub else ', no subflow'}", args.frames, args.size, seeds,
                                    [f"batch.runner={args.runner}", f"batch.workers={w}", f"batch.scene_subflow={str(sub).lower()}"]))  # fmt: skip
@@ -103,7 +108,7 @@ def main() -> None:
     print("\nstart-up (Prefect API server + task runner / Dask cluster), not in the wall column above:")
     for r in out:
         p = r["phases"]
-        split = (f" (API server {p['api_startup_s']:.1f} s, batch flow run {p['flow_start_s']:.1f} s, task runner {p['runner_startup_s']:.1f} s)"
+        split = (f" (Prefect import {p.get('import_s', 0.0):.1f} s, API server {p['api_startup_s']:.1f} s, batch flow run {p['flow_start_s']:.1f} s, task runner {p['runner_startup_s']:.1f} s)"
                  if p else "")  # fmt: skip
         print(f"  {r['setting']}: {r['startup']:.1f} s{split}")
     print("\norchestration phases, seconds summed over scenes (batch.json):\n")

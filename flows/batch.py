@@ -8,8 +8,12 @@
   task that runs the ``reconstruct_scene`` flow as a subflow, so the UI shows one flow run per scene
   (``batch.scene_subflow=false``: the task calls the steps directly, the UI shows the scene tasks
   only, and the per-scene flow run and per-step task runs are not paid for).
-* ``batch.json`` holds the orchestration phases (API and runner start-up, dispatch, subflow
-  enter/exit, per-step tasks, result collection, shutdown), summed over scenes, and per scene.
+* ``batch.json`` holds the orchestration phases (Prefect import, API and runner start-up, dispatch,
+  subflow enter/exit, per-step tasks, result collection, shutdown), summed over scenes, and per scene.
+* Frame progress: the in-process runners draw the steps' tqdm bars under the scene bar; process and
+  Dask workers log rate-limited lines instead (``flows.steps.LogProgress``), which reach the driver:
+  a Dask worker forwards its ``semrecon`` records as Dask events (``worker_logging``), a process-pool
+  child writes them to the stderr it inherited. ``runner.progress=false`` turns both off.
 * A scene that fails is a row with ``status=failed`` and its error; the others go on.
 * The batch folder is fixed by the shared config (``<dataset>-<hash>``), so the same command finds
   it again: a scene whose ``metrics.json`` there was written with the same config, and whose
@@ -23,11 +27,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import json
 import logging
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -43,7 +49,7 @@ from flows.store import ArtifactStore
 log = logging.getLogger("semrecon")
 
 RUNNERS = ("sequential", "threads", "processes", "dask")
-
+LOG_TOPIC = "semrecon-log"  # Dask event topic: the workers' semrecon log records, re-logged by the driver
 
 
 @dataclass(frozen=True)
@@ -147,6 +153,7 @@ def run_scene_job(job: SceneJob, orchestrated: bool, submitted: float | None = N
     from flows.reconstruct import reconstruct
 
     phases = {"submitted": submitted, "task_in": time.time(), "worker": f"{os.getpid()}/{threading.get_ident()}"}
+    worker_logging()
     os.makedirs(job.output_dir, exist_ok=True)
     if orchestrated:
         metrics = dict(_timed_scene_flow(phases)(job.cfg, job.output_dir))
@@ -191,6 +198,63 @@ def _timed_scene_flow(phases: dict):
 
     called = 0.0
     return call
+
+
+# -- feedback from worker processes -----------------------------------------------------------------
+_worker_logging_done = False
+_worker_logging_lock = threading.Lock()
+
+
+class _DaskForward(logging.Handler):
+    """A Dask worker's semrecon records as events on ``LOG_TOPIC``: the scheduler passes them on to
+    the subscribed driver (``_subscribe_worker_logs``), on a LocalCluster as on a remote cluster."""
+
+    def __init__(self, worker):
+        super().__init__(logging.INFO)
+        self.worker = worker
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.worker.log_event(LOG_TOPIC, {"name": record.name, "level": record.levelno, "msg": record.getMessage()})
+        except Exception:  # a log line is never worth a scene
+            self.handleError(record)
+
+
+def worker_logging() -> None:
+    """In a worker process (once): the step lines and frame-progress lines of the semrecon logger
+    reach the driver. A Dask worker forwards them as Dask events; a process-pool child (which
+    inherits the driver's stderr) writes them there. The driver's own process is left alone."""
+    global _worker_logging_done
+    from flows.steps import in_worker_process
+
+    with _worker_logging_lock:
+        if _worker_logging_done or not in_worker_process():
+            return
+        _worker_logging_done = True
+        try:
+            from distributed import get_worker
+
+            handler: logging.Handler = _DaskForward(get_worker())
+        except (ImportError, ValueError):
+            handler = logging.StreamHandler()  # sys.stderr: the driver's terminal
+            clear = "\r\x1b[2K" if getattr(sys.stderr, "isatty", lambda: False)() else ""  # over the scene bar's line
+            handler.setFormatter(logging.Formatter(clear + "[%(asctime)s] %(message)s"))
+        logger = logging.getLogger("semrecon")
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+        logger.propagate = False  # not twice through whatever the worker's root logger prints
+
+
+def _relog(event) -> None:
+    _, msg = event
+    logging.getLogger(str(msg.get("name", "semrecon"))).log(int(msg.get("level", logging.INFO)), "%s", msg.get("msg", ""))
+
+
+def _subscribe_worker_logs(client) -> None:
+    try:
+        client.subscribe_topic(LOG_TOPIC, _relog)
+    except Exception as e:  # an older scheduler: the scenes run, their lines stay in the workers
+        log.warning("batch: Dask worker log lines not forwarded: %s", e)
 
 
 def phase_summary(phases: dict[str, dict]) -> dict[str, float]:
@@ -250,10 +314,19 @@ def run_batch(cfg: DictConfig) -> BatchResult:
     return result
 
 
+@contextlib.contextmanager
 def _progress(cfg: DictConfig, total: int):
+    """The scene bar; while it shows, console log lines are written above the bars (tqdm.write)
+    instead of through them (the frame bars of in-process runners, the lines of workers)."""
     from tqdm.auto import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
 
-    return tqdm(total=total, desc="scenes", unit="scene", disable=not cfg.runner.progress)
+    if not cfg.runner.progress:
+        with tqdm(total=total, disable=True) as bar:
+            yield bar
+        return
+    with logging_redirect_tqdm(), tqdm(total=total, desc="scenes", unit="scene") as bar:
+        yield bar
 
 
 def _record(outcomes: dict, job: SceneJob, get: Callable[[], dict], bar, phases: dict | None = None) -> None:
@@ -326,11 +399,13 @@ def _start_task_runner(batch_cfg: DictConfig) -> None:
     runner = FlowRunContext.get().task_runner
     if hasattr(type(runner), "client"):  # prefect_dask.DaskTaskRunner
         client = runner.client
+        _subscribe_worker_logs(client)
         if not batch_cfg.get("dask_address"):
             client.wait_for_workers(int(batch_cfg.workers), timeout=120)
 
 
 def _run_with_prefect(cfg: DictConfig, todo: list[SceneJob]) -> tuple[dict, float, dict]:
+    t0 = time.perf_counter()  # Prefect's import (2-3 s on these cores, the first time in a process) is start-up too
     from prefect import flow, task
     from prefect.cache_policies import NO_CACHE
     from prefect.futures import as_completed
@@ -338,7 +413,7 @@ def _run_with_prefect(cfg: DictConfig, todo: list[SceneJob]) -> tuple[dict, floa
     from flows.prefect_api import prefect_api
     from flows.reconstruct import _quiet_prefect
 
-    t0 = time.perf_counter()
+    imported = time.perf_counter() - t0
     # batch.scene_subflow=false: each scene task calls the steps directly (no flow run per scene, no
     # task run per step): what the Prefect UI then shows is the batch flow and one task per scene.
     subflow = bool(cfg.batch.get("scene_subflow", True))
@@ -368,7 +443,8 @@ def _run_with_prefect(cfg: DictConfig, todo: list[SceneJob]) -> tuple[dict, floa
     t_end = time.perf_counter()
     log.info("Prefect API %s (start-up %.1f s)", api["url"], api["startup_s"])
     startup = started.get("t", t0) - t0
-    summary = {"api_startup_s": round(api["startup_s"], 3), "flow_start_s": round(started.get("flow", t0) - t0 - api["startup_s"], 3),
+    summary = {"import_s": round(imported, 3), "api_startup_s": round(api["startup_s"], 3),
+               "flow_start_s": round(started.get("flow", t0) - t0 - imported - api["startup_s"], 3),
                "runner_startup_s": round(started.get("t", t0) - started.get("flow", t0), 3),
                "submit_s": round(started.get("submitted", t_end) - started.get("t", t0), 3),
                "shutdown_s": round(t_end - started.get("collected", t_end), 3),  # the batch flow's end, the cluster's close
