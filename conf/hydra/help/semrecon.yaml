@@ -24,13 +24,13 @@ template: |
                (import a trajectory: tracker.path=<TUM txt | .log | ScanNet pose/>)
     keyframes  keyframe selection for the semantic steps: motion, every_n
     tsdf       TSDF fusion + marching cubes (voxel_size, trunc_voxels, depth_max, ...)
-    segmenter  learned masks R_rgb: simulated (default), oracle, none; oracle/simulated need 2D labels
-    masks      R_d + R* + the sparse semantic object map (t_iou, t_p1, t_p2, ...)
+    segmenter  learned masks R_rgb: simulated (default), oracle, model (YOLO-seg ONNX at segmenter.path), none; oracle/simulated need 2D labels
+    masks      R_d + R* + the sparse semantic object map (t_iou, t_p1, t_p2, ...); masks=paper: the rules as written
     fusion     label fusion of the consistent masks onto the mesh (count | bayes votes)
     network    the 2D-3D network's inference (network.checkpoint=<file>; masks, num_views)
     scoring    ATE/RPE and reconstruction accuracy/completeness/F-score settings
     paths      store (artifact root) and outputs (run folders)
-    runner     orchestrator (prefect | none) and progress bars
+    runner     orchestrator (prefect | none), progress (bars in the driver, log lines from workers: runner.frame_progress, runner.progress_log_s)
     experiment named deltas of the defaults (e.g. experiment=exact)
     sweep      declared sweeps, run with -m (e.g. -m +sweep=voxel_size)
 
