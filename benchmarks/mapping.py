@@ -8,12 +8,18 @@ time, as the cached flow does: no pass holds the sequence in memory.
 
 Passes, on the same frames:
 
-1. ``mapping``: a tracker thread (``tasks.icp_tracker.ICPTracker``, default settings, one numba
-   thread, ``nogil`` kernels) reads and decodes each frame, tracks it and puts (pose, colour,
+1. ``mapping``: three threads. A reader (``tasks.frames.prefetch``) reads and decodes frames from
+   Zarr up to ``--prefetch`` frames ahead; a tracker thread (``tasks.icp_tracker.ICPTracker``,
+   default settings, one numba thread, ``nogil`` kernels) tracks each frame and puts (pose, colour,
    depth) into a bounded queue (``--queue`` frames); an integration thread fuses them into
-   semrecon's ``tasks.tsdf_mesh.TSDFVolume`` (what the TSDF step function runs). End-to-end fps = frames / wall
-   time from the first read to the last integration; the mesh is extracted after that (timed
-   separately).
+   semrecon's ``tasks.tsdf_mesh.TSDFVolume`` (what the TSDF step function runs). End-to-end fps =
+   frames / wall time from the first read to the last integration; the mesh is extracted after
+   that (timed separately). ``--fast`` adds passes with the faster tracker settings (stride-2 finest
+   level; 160x120 finest level).
+   GIL: the numba kernels are ``nogil`` and Open3D 0.19's ``VoxelBlockGrid.integrate`` lets other
+   threads run, but ``compute_unique_block_coordinates`` holds the GIL for its whole call (a probe
+   thread never ran during 23 of 39 calls, against 1-3 of 39 for a ``nogil`` numba loop of the
+   same length), as do the Python parts of the tracker and of Zarr's reads.
 2. TSDF alone on the tracked poses, three volumes fed frame by frame in turn (so the machine's
    load hits them alike): semrecon's ``TSDFVolume.integrate`` (conversions included) and bare
    Open3D ``compute_unique_block_coordinates`` + ``integrate`` on a ``VoxelBlockGrid`` of the same
@@ -28,6 +34,8 @@ wall times are noisy, so CPU time per frame (thread time) is printed beside them
 Run from the repository root:
     .venv/bin/python benchmarks/mapping.py                 # 1000 frames (renders them first once)
     .venv/bin/python benchmarks/mapping.py --frames 200
+    .venv/bin/python benchmarks/mapping.py --frames 1000 --no-compare --fast   # the mapping passes only
+    .venv/bin/python benchmarks/mapping.py --frames 1000 --no-compare --process   # + fusion in a child process
 """
 
 from __future__ import annotations
@@ -126,41 +134,53 @@ class PeakRSS:
 
 
 # --------------------------------------------------------------------------- passes
-def mapping_pass(g, cam, tsdf: TSDFParams, queue_size: int):
-    from tasks.icp_tracker import ICPTracker
+def mapping_pass(g, cam, tsdf: TSDFParams, queue_size: int, prefetch_size: int, params=None):
+    """Three threads: a reader (``tasks.frames.prefetch``: Zarr read + zstd decode, up to
+    ``prefetch_size`` frames ahead), the tracker, and the fusion (``queue_size`` frames behind the
+    tracker at most). Everything heavy releases the GIL: the numba kernels are ``nogil``, Open3D's
+    integration and numcodecs' zstd release it; what holds it is the Python between them."""
+    from tasks.frames import prefetch
+    from tasks.icp_tracker import ICPParams, ICPTracker
 
+    params = params or ICPParams()
     n = g["depth"].shape[0]
     q: queue.Queue = queue.Queue(maxsize=queue_size)
     poses = np.full((n, 4, 4), np.nan)
     lost = np.zeros(n, bool)
     stats: dict = {}
-    tracker = ICPTracker(cam)
+    read_stats: dict = {}
+    tracker = ICPTracker(cam, params)
     c, d = read(g, 0)
-    ICPTracker(cam).track(c, d)  # numba loads its cache here, not in the timed run
+    ICPTracker(cam, params).track(c, d)  # numba loads its cache here, not in the timed run
 
     def track_all():
-        t_cpu, t_track, t_read = time.thread_time(), 0.0, 0.0
-        for i in range(n):
-            t0 = time.perf_counter()
-            c, d = read(g, i)
+        t_cpu, t_track, t_put = time.thread_time(), 0.0, 0.0
+        for i, (c, d) in enumerate(prefetch((read(g, i) for i in range(n)), prefetch_size, read_stats)):
             t1 = time.perf_counter()
             poses[i], lost[i], _, _ = tracker.track(c, d)
-            t_track += time.perf_counter() - t1
-            t_read += t1 - t0
+            t2 = time.perf_counter()
+            t_track += t2 - t1
             q.put((poses[i], c, d))
+            t_put += time.perf_counter() - t2
         q.put(None)
-        stats.update(track_s=t_track, read_s=t_read, track_cpu_s=time.thread_time() - t_cpu)
+        stats.update(track_s=t_track, put_s=t_put, track_cpu_s=time.thread_time() - t_cpu)
 
     volume = TSDFVolume(cam, tsdf)
     fused: dict = {}
 
     def integrate_all():
-        t_cpu = time.thread_time()
-        for pose, c, d in iter(q.get, None):
-            volume.integrate(pose, c, d)
-        fused["cpu_s"] = time.thread_time() - t_cpu
+        t_cpu, t_wait = time.thread_time(), 0.0
+        while True:
+            t0 = time.perf_counter()
+            item = q.get()
+            t_wait += time.perf_counter() - t0
+            if item is None:
+                break
+            volume.integrate(*item)
+        fused.update(cpu_s=time.thread_time() - t_cpu, wait_s=t_wait)
 
     with PeakRSS() as rss:
+        load0 = os.getloadavg()[0]
         t0, p0 = time.perf_counter(), time.process_time()
         threads = [threading.Thread(target=track_all), threading.Thread(target=integrate_all)]
         for t in threads:
@@ -173,7 +193,70 @@ def mapping_pass(g, cam, tsdf: TSDFParams, queue_size: int):
         extract_s = time.perf_counter() - t1
     return dict(wall_s=wall, process_cpu_s=process_cpu, extract_s=extract_s, rss=rss.peak, poses=poses, lost=int(lost.sum()),
                 relocalised=tracker.num_relocalised, keyframes=tracker.num_keyframes, res=volume, mesh=mesh,
-                integrate_cpu_s=fused["cpu_s"], **stats)
+                integrate_cpu_s=fused["cpu_s"], integrate_wait_s=fused["wait_s"], load=(load0, os.getloadavg()[0]),
+                read=read_stats, **stats)
+
+
+def _fusion_process(store: str, camera: tuple, tsdf: dict, prefetch_size: int, poses_q, out_q) -> None:
+    """The fusion in a process of its own (its own GIL): reads and decodes the frames itself from
+    the Zarr store, in order, and fuses each with the pose the tracker sends ((i, pose); None ends)."""
+    import zarr
+
+    from tasks.frames import prefetch
+
+    g = zarr.open_group(store, mode="r")
+    n = g["depth"].shape[0]
+    volume = TSDFVolume(PinholeCamera(*camera), TSDFParams(**tsdf))
+    out_q.put("ready")
+    wait = 0.0
+    with PeakRSS() as rss:
+        c0, p0 = time.thread_time(), time.process_time()
+        for i, (c, d) in enumerate(prefetch((read(g, i) for i in range(n)), prefetch_size)):
+            t0 = time.perf_counter()
+            item = poses_q.get()
+            wait += time.perf_counter() - t0
+            if item is None:
+                break
+            volume.integrate(item[1], c, d)
+        cpu, pcpu = time.thread_time() - c0, time.process_time() - p0
+        mesh = volume.extract_mesh()
+    out_q.put(dict(cpu_s=cpu, process_cpu_s=pcpu, wait_s=wait, integrate_s=volume.integrate_seconds,
+                   num=volume.num_integrated, vertices=len(mesh.vertices), rss=rss.peak))
+
+
+def mapping_process_pass(g, cam, tsdf: TSDFParams, queue_size: int, prefetch_size: int, store: str):
+    """As ``mapping_pass`` with the fusion in a child process (``_fusion_process``): only poses cross
+    the process boundary; the child decodes the frames a second time (CPU) to hold no GIL in common."""
+    import dataclasses
+    import multiprocessing as mp
+
+    from tasks.frames import prefetch
+    from tasks.icp_tracker import ICPTracker
+
+    ctx = mp.get_context("spawn")
+    poses_q, out_q = ctx.Queue(maxsize=queue_size), ctx.Queue()
+    camera = (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    child = ctx.Process(target=_fusion_process, args=(store, camera, dataclasses.asdict(tsdf), prefetch_size, poses_q, out_q))
+    child.start()
+    assert out_q.get(timeout=120) == "ready"
+    n = g["depth"].shape[0]
+    poses = np.full((n, 4, 4), np.nan)
+    tracker = ICPTracker(cam)
+    c, d = read(g, 0)
+    ICPTracker(cam).track(c, d)
+    read_stats: dict = {}
+    with PeakRSS() as rss:
+        t0, p0, c0 = time.perf_counter(), time.process_time(), time.thread_time()
+        for i, (c, d) in enumerate(prefetch((read(g, i) for i in range(n)), prefetch_size, read_stats)):
+            poses[i] = tracker.track(c, d)[0]
+            poses_q.put((i, poses[i]))
+        poses_q.put(None)
+        track_cpu, parent_cpu = time.thread_time() - c0, time.process_time() - p0
+        res = out_q.get()
+        wall = time.perf_counter() - t0
+    child.join()
+    return dict(wall_s=wall, parent_cpu_s=parent_cpu, track_cpu_s=track_cpu, child=res, rss=rss.peak, poses=poses,
+                read=read_stats)
 
 
 def tsdf_comparison_pass(g, cam, poses, tsdf: TSDFParams):
@@ -223,6 +306,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--voxel", type=float, default=0.02)
     ap.add_argument("--queue", type=int, default=8, help="frames the tracker may run ahead of the fusion")
+    ap.add_argument("--prefetch", type=int, default=8, help="frames the reader may decode ahead of the tracker (0: "
+                    "the tracker thread reads)")
+    ap.add_argument("--fast", action="store_true", help="also run the passes with the faster tracker settings")
+    ap.add_argument("--process", action="store_true", help="also run the pass with the fusion in a child process")
+    ap.add_argument("--no-compare", action="store_true", help="skip the TSDF-alone comparison with bare Open3D")
     args = ap.parse_args()
     from tasks.trajectory_metrics import absolute_trajectory_error
 
@@ -234,21 +322,54 @@ def main() -> None:
           f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, load average {os.getloadavg()[0]:.2f}")
     print(f"{n} frames {cam.width}x{cam.height} from {g.store}, {args.voxel * 100:.0f} cm voxels, queue {args.queue}")
     print(f"RSS before the passes: {PeakRSS.now() / 2**30:.2f} GB")
-    m = mapping_pass(g, cam, tsdf, args.queue)
-    ate = absolute_trajectory_error(m["poses"], g["gt_poses"][:]).rmse
-    print(f"\nmapping (tracker thread + integration thread): {m['wall_s']:.1f} s wall for {n} frames = "
-          f"{n / m['wall_s']:.1f} fps end to end (reading and decoding from Zarr included); mesh extraction "
-          f"{m['extract_s']:.1f} s after; peak RSS {m['rss'] / 2**30:.2f} GB")
-    print(f"  process CPU (all threads: tracker, fusion, Zarr's decoding loop): {1e3 * m['process_cpu_s'] / n:.1f} ms/frame, "
-          f"so two free cores could run {2 * n / m['process_cpu_s']:.0f} fps at most")
-    print(f"  tracker: {1e3 * m['track_s'] / n:.2f} ms/frame wall, {1e3 * m['track_cpu_s'] / n:.2f} ms/frame thread CPU "
-          f"(reading included), reading {1e3 * m['read_s'] / n:.2f} ms/frame; ATE {1e3 * ate:.2f} mm, "
-          f"{m['lost']} lost, {m['relocalised']} relocalised, {m['keyframes']} keyframes")
-    r = m["res"]
-    print(f"  fusion: {1e3 * r.integrate_seconds / r.num_integrated:.2f} ms/frame wall inside TSDFVolume.integrate, "
-          f"{1e3 * m['integrate_cpu_s'] / n:.2f} ms/frame thread CPU (waiting on the queue included); "
-          f"mesh {len(m['mesh'].vertices)} vertices")
-    t = tsdf_comparison_pass(g, cam, m["poses"], tsdf)
+    variants = {"default": None}
+    if args.fast:
+        from tasks.icp_tracker import ICPParams
+        from dataclasses import replace
+
+        variants["finest stride 2"] = replace(ICPParams(), source_stride=(1, 1, 2))
+        variants["finest 160x120"] = replace(ICPParams(), finest_downsample=-1, finest_width=160)
+    for label, params in variants.items():
+        m = mapping_pass(g, cam, tsdf, args.queue, args.prefetch, params)
+        ate = absolute_trajectory_error(m["poses"], g["gt_poses"][:]).rmse
+        rd = m["read"]
+        print(f"\nmapping, tracker {label} (reader thread -> tracker thread -> integration thread): {m['wall_s']:.1f} s "
+              f"wall for {n} frames = {n / m['wall_s']:.1f} fps end to end (reading and decoding from Zarr included); "
+              f"load average {m['load'][0]:.2f} -> {m['load'][1]:.2f}; mesh extraction {m['extract_s']:.1f} s after; "
+              f"peak RSS {m['rss'] / 2**30:.2f} GB")
+        print(f"  process CPU (all threads: reader, Zarr's decoding, tracker, fusion): {1e3 * m['process_cpu_s'] / n:.1f} "
+              f"ms/frame, {m['process_cpu_s'] / m['wall_s']:.2f} cores busy on average, so two free cores could run "
+              f"{2 * n / m['process_cpu_s']:.0f} fps at most")
+        print(f"  reader (prefetch {args.prefetch} frames): {1e3 * rd['read_s'] / n:.2f} ms/frame wall, "
+              f"{1e3 * rd['read_cpu_s'] / n:.2f} ms/frame thread CPU (Zarr decodes in its own threads too); the tracker "
+              f"waited {1e3 * rd['wait_s'] / n:.2f} ms/frame for frames")
+        print(f"  tracker: {1e3 * m['track_s'] / n:.2f} ms/frame wall in track(), {1e3 * m['track_cpu_s'] / n:.2f} "
+              f"ms/frame thread CPU; blocked on a full fusion queue {1e3 * m['put_s'] / n:.2f} ms/frame; ATE "
+              f"{1e3 * ate:.2f} mm, {m['lost']} lost, {m['relocalised']} relocalised, {m['keyframes']} keyframes")
+        r = m["res"]
+        print(f"  fusion: {1e3 * r.integrate_seconds / r.num_integrated:.2f} ms/frame wall inside TSDFVolume.integrate, "
+              f"{1e3 * m['integrate_cpu_s'] / n:.2f} ms/frame thread CPU, waited {1e3 * m['integrate_wait_s'] / n:.2f} "
+              f"ms/frame for the tracker; mesh {len(m['mesh'].vertices)} vertices")
+        if label == "default":
+            tracked = m["poses"]
+    if args.process:
+        m = mapping_process_pass(g, cam, tsdf, args.queue, args.prefetch, str(g.store.root))
+        ate = absolute_trajectory_error(m["poses"], g["gt_poses"][:]).rmse
+        ch = m["child"]
+        cpu = m["parent_cpu_s"] + ch["process_cpu_s"]
+        print(f"\nmapping with the fusion in a child process (reader + tracker in this one; the child reads and decodes "
+              f"the frames again): {m['wall_s']:.1f} s wall = {n / m['wall_s']:.1f} fps end to end (extraction in the "
+              f"child included); load average at the end {os.getloadavg()[0]:.2f}")
+        print(f"  CPU: this process {1e3 * m['parent_cpu_s'] / n:.1f} ms/frame (tracker thread {1e3 * m['track_cpu_s'] / n:.1f}), "
+              f"child {1e3 * ch['process_cpu_s'] / n:.1f} ms/frame (fusion thread {1e3 * ch['cpu_s'] / n:.1f}); "
+              f"{cpu / m['wall_s']:.2f} cores busy; the tracker waited {1e3 * m['read']['wait_s'] / n:.2f} ms/frame for frames, "
+              f"the fusion {1e3 * ch['wait_s'] / n:.2f} ms/frame for poses")
+        print(f"  ATE {1e3 * ate:.2f} mm; mesh {ch['vertices']} vertices; peak RSS {m['rss'] / 2**30:.2f} GB + child "
+              f"{ch['rss'] / 2**30:.2f} GB")
+    if args.no_compare:
+        print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
+        return
+    t = tsdf_comparison_pass(g, cam, tracked, tsdf)
     print(f"\nTSDF integration alone, same frames and poses, the three interleaved frame by frame (ms per frame; "
           f"peak RSS with all three volumes {t['rss'] / 2**30:.2f} GB, {t['blocks']} blocks of {tsdf.block_resolution}^3):")
     for k in t["wall"]:

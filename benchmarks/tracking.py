@@ -30,7 +30,10 @@ Data:
 
 Scores (``tasks.trajectory_metrics``): ATE RMSE after rigid alignment, RPE per frame (translation
 RMSE in mm, rotation RMSE in degrees). Timing: mean wall time per frame in the tracking call,
-first frame excluded; semrecon's ICP after one warm-up run (numba loads from its cache). The
+first frame excluded; semrecon's ICP after one warm-up run (numba loads from its cache); beside it
+the process CPU time per frame. Open3D's OpenMP threads spin-wait: with other jobs on the 2 cores
+one tensor odometry call went from ~90 ms to ~800 ms (DESIGN.md), so on a shared machine run the
+peers single-threaded, ``OMP_NUM_THREADS=1``, like semrecon's tracker. The
 machine has 2 cores shared with other jobs: times are noisy, which is why the peers are measured
 in the same run and the table gives ratios.
 
@@ -39,6 +42,8 @@ Run from the repository root:
     .venv/bin/python benchmarks/tracking.py --data livingroom --no-slow-peers
     .venv/bin/python benchmarks/tracking.py --data synthetic --frames 100
     .venv/bin/python benchmarks/tracking.py --data synthetic --rooms default oblique fast --no-slow-peers
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/tracking.py --rooms default oblique fast --no-slow-peers --no-slam \
+        --variants stride 160x120 previous "loop closure"     # the run in README.md
 """
 
 from __future__ import annotations
@@ -79,6 +84,7 @@ class Row:
     name: str
     ms: float
     ms_median: float
+    cpu_ms: float  # process CPU time per frame (all threads of this process: Open3D runs OMP_NUM_THREADS)
     ate_m: float
     ate_sim_m: float
     rpe_mm: float
@@ -123,8 +129,22 @@ ROOMS = {  # synthetic room variants: SyntheticConfig options over the defaults
 
 
 def load_synthetic(num_frames: int, seed: int, room: str = "default") -> Data:
+    """The frames of a synthetic room, rendered once (~0.3 s of CPU per frame) into a Zarr store
+    under ``artifacts/bench/`` and read back from there on later runs (same frames, bit for bit)."""
+    import zarr
+
     from tasks.synthetic import SyntheticConfig, open_synthetic_sequence
 
+    path = ROOT / "artifacts" / "bench" / f"tracking_{room}_seed{seed}_{num_frames}.zarr"
+    label = f"synthetic seed={seed}" + ("" if room == "default" else f" room={room}")
+    if path.exists():
+        g = zarr.open_group(str(path), mode="r")
+        if g.attrs.get("complete"):
+            w, h, fx, fy, cx, cy = g.attrs["camera"]
+            cam = PinholeCamera(int(w), int(h), fx, fy, cx, cy)
+            colors = [np.ascontiguousarray(c, dtype=np.uint8) for c in g["color"][:]]
+            depths = [np.ascontiguousarray(d, dtype=np.float32) for d in g["depth"][:]]
+            return Data(label, cam, colors, depths, np.asarray(g["poses"][:], dtype=np.float64), "ground truth")
     seq = open_synthetic_sequence(SyntheticConfig(seed=seed, num_frames=num_frames, **ROOMS[room]))
     cam = getattr(seq, "depth_camera", None) or getattr(seq, "camera")
     colors, depths, poses = [], [], []
@@ -133,7 +153,11 @@ def load_synthetic(num_frames: int, seed: int, room: str = "default") -> Data:
         colors.append(np.ascontiguousarray(f.color))
         depths.append(np.ascontiguousarray(f.depth, dtype=np.float32))
         poses.append(np.asarray(f.pose, dtype=np.float64))
-    label = f"synthetic seed={seed}" + ("" if room == "default" else f" room={room}")
+    g = zarr.open_group(str(path), mode="w")
+    g.create_array("color", data=np.stack(colors), chunks=(1,) + colors[0].shape)
+    g.create_array("depth", data=np.stack(depths), chunks=(1,) + depths[0].shape)
+    g.create_array("poses", data=np.stack(poses))
+    g.attrs.update(camera=[cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy], complete=True)
     return Data(label, cam, colors, depths, np.stack(poses), "ground truth")
 
 
@@ -141,12 +165,14 @@ def load_synthetic(num_frames: int, seed: int, room: str = "default") -> Data:
 def run_icp(data: Data, params: ICPParams, repeats: int = 2):
     frames = [(True, c, d) for c, d in zip(data.colors, data.depths)]
     track_icp(frames[:3], 3, data.camera, params)  # warm-up: numba loads (or compiles) here
-    best = None
+    best, best_cpu = None, 0.0
     for _ in range(repeats):
+        c0 = time.process_time()
         res = track_icp(frames, len(frames), data.camera, params)
+        cpu = time.process_time() - c0
         if best is None or res.seconds[1:].mean() < best.seconds[1:].mean():
-            best = res
-    return best.poses, best.seconds, best.lost, best.notes
+            best, best_cpu = res, cpu
+    return best.poses, best.seconds, best.lost, best.notes, best_cpu
 
 
 def _legacy_o3d(data: Data, scale: float, jacobian: str, depth_diff_max: float = 0.03):
@@ -259,12 +285,20 @@ def run_default_tracker(data: Data):
 
 
 # --------------------------------------------------------------------------- scoring / profile
+def timed_cpu(fn: Callable):
+    """fn()'s output with the process CPU seconds of the call appended (ICP runs time themselves)."""
+    c0 = time.process_time()
+    out = fn()
+    return out if len(out) == 5 else (*out, time.process_time() - c0)
+
+
 def score(name: str, data: Data, out) -> Row:
-    poses, seconds, lost, notes = out
+    poses, seconds, lost, notes, cpu_s = out
     ate = absolute_trajectory_error(poses, data.reference)
     ate_sim = absolute_trajectory_error(poses, data.reference, with_scale=True)
     rpe = relative_pose_error(poses, data.reference)
-    row = Row(name, 1e3 * seconds[1:].mean(), 1e3 * float(np.median(seconds[1:])), ate.rmse, ate_sim.rmse,
+    row = Row(name, 1e3 * seconds[1:].mean(), 1e3 * float(np.median(seconds[1:])), 1e3 * cpu_s / len(seconds), ate.rmse,
+              ate_sim.rmse,
               1e3 * rpe.trans_rmse, rpe.rot_rmse, int(lost.sum()), notes=notes, poses=poses)
     if data.ground_truth_head is not None:
         k = len(data.ground_truth_head)
@@ -295,7 +329,8 @@ def profile_icp(data: Data, params: ICPParams) -> list[str]:
 
         return run
 
-    patched = [(K, n, True) for n in ("icp_normal_equations", "photometric_normal_equations", "unpack_normal_equations")]
+    patched = [(K, n, True) for n in ("icp_gauss_newton", "icp_normal_equations", "photometric_normal_equations",
+                                      "unpack_normal_equations")]
     patched += [(F, n, False) for n in ("downsample_depth", "downsample_gray", "gradient_maps", "vertex_normal_maps")]
     originals = [(m, n, getattr(m, n)) for m, n, _ in patched]
     tr = ICPTracker(data.camera, params)
@@ -339,13 +374,15 @@ def print_table(data: Data, rows: list[Row], ours: list[str]) -> None:
     print(f"\n== {data.name}: {len(data.depths)} frames {data.camera.width}x{data.camera.height}, scored against "
           f"{data.reference_kind}")
     head = "GT0-4 mm " if data.ground_truth_head is not None else ""
-    print(f"{'tracker':<44s} {'ms/frame':>8s} {'median':>7s} {'fps':>6s} {'ATE mm':>7s} {'ATEsim':>7s} {head}"
+    print(f"{'tracker':<48s} {'ms/frame':>8s} {'median':>7s} {'CPU ms':>7s} {'fps':>6s} {'ATE mm':>7s} {'ATEsim':>7s} {head}"
           f"{'RPE mm':>7s} {'RPE deg':>7s} {'lost':>4s}")
     for r in rows:
         h = f"{1e3 * r.ate_head_m:8.3f} " if data.ground_truth_head is not None else ""
-        print(f"{r.name:<44s} {r.ms:8.2f} {r.ms_median:7.2f} {1e3 / r.ms:6.1f} {1e3 * r.ate_m:7.2f} "
+        print(f"{r.name:<48s} {r.ms:8.2f} {r.ms_median:7.2f} {r.cpu_ms:7.2f} {1e3 / r.ms:6.1f} {1e3 * r.ate_m:7.2f} "
               f"{1e3 * r.ate_sim_m:7.2f} {h}{r.rpe_mm:7.2f} {r.rpe_deg:7.3f} {r.lost:4d}")
-    print("ATE: RMSE after rigid alignment; ATEsim: after a similarity (scale) alignment; RPE: per frame."
+    print("ms/frame, median: wall time per frame; CPU ms: process CPU time per frame (all threads: Open3D's peers run "
+          "OMP_NUM_THREADS, semrecon ICP 1), steadier than wall time on a shared machine. "
+          "ATE: RMSE after rigid alignment; ATEsim: after a similarity (scale) alignment; RPE: per frame."
           + (" GT0-4: ATE of frames 0-4 against the ground truth of noisy_5frames (the only GT here)."
              if data.ground_truth_head is not None else ""))
     if data.ground_truth_head is not None:
@@ -357,7 +394,7 @@ def print_table(data: Data, rows: list[Row], ours: list[str]) -> None:
     for o in [r for r in rows if r.name in ours]:
         print(f"ratios of {o.name} to each peer (speed-up = peer ms / ours; ATE, RPE ratio = ours / peer):")
         for p in peers:
-            print(f"  vs {p.name:<40s} speed-up {p.ms / o.ms:6.1f}x   ATE ratio {o.ate_m / p.ate_m:5.2f}   "
+            print(f"  vs {p.name:<44s} speed-up {p.ms / o.ms:6.1f}x wall {p.cpu_ms / o.cpu_ms:6.1f}x CPU   ATE ratio {o.ate_m / p.ate_m:5.2f}   "
                   f"RPE ratio {o.rpe_mm / p.rpe_mm:5.2f}")
         if o.notes:
             print(f"  {o.name}: {len(o.notes)} notes, first: {o.notes[:3]}")
@@ -367,6 +404,9 @@ def print_table(data: Data, rows: list[Row], ours: list[str]) -> None:
         prefix = "summary" if "room=" not in data.name else f"room summary ({data.name.split('room=')[1]})"
         print(f"{prefix}: fps={1e3 / o.ms:.1f} ate_m={o.ate_m:.4f} best_peer_ate_m={min(p.ate_m for p in peers):.4f} "
               f"fastest_peer_fps={max(1e3 / p.ms for p in peers):.1f}")
+        fastest = min(peers, key=lambda p: p.ms)
+        print(f"{prefix} in CPU time: semrecon {o.cpu_ms:.2f} ms/frame, fastest peer ({fastest.name}) {fastest.cpu_ms:.2f} "
+              f"ms/frame of CPU ({fastest.ms:.2f} wall): {fastest.cpu_ms / o.cpu_ms:.1f}x CPU, {fastest.ms / o.ms:.1f}x wall")
 
 
 def bench(data: Data, args) -> None:
@@ -376,6 +416,8 @@ def bench(data: Data, args) -> None:
         "semrecon ICP, relocalisation off": ICPParams(relocalisation=False),
         "semrecon ICP, 2 threads": replace(ICPParams(), num_threads=2),
         "semrecon ICP, finest source stride 2": replace(ICPParams(), source_stride=(1, 1, 2)),
+        "semrecon ICP, finest 160x120 (finest_width 160)": replace(ICPParams(), finest_downsample=-1, finest_width=160),
+        "semrecon ICP, previous default (convergence 5e-5)": replace(ICPParams(), convergence_eps=5e-5),
         "semrecon ICP + photometric 3e-3": replace(ICPParams(), photometric_weight=3e-3),
         "semrecon ICP + Manhattan prior 0.01": replace(ICPParams(), manhattan_weight=0.01),
         "semrecon ICP + planes 0.01": replace(ICPParams(), plane_weight=0.01),
@@ -397,7 +439,7 @@ def bench(data: Data, args) -> None:
                   ("Open3D legacy colour 640x480 dd=0.03 f2f", lambda: _legacy_o3d(data, 1.0, "color"))]
     for name, fn in peers:
         print(f"[{data.name}] {name} ...", flush=True)
-        rows.append(score(name, data, fn()))
+        rows.append(score(name, data, timed_cpu(fn)))
     print_table(data, rows, ours)
     print(f"\nprofile of semrecon ICP (default) on {data.name} (one more run, kernels timed):")
     print("\n".join(profile_icp(data, ICPParams())))
@@ -419,7 +461,8 @@ def main() -> None:
     import numba
 
     print(f"cores: {os.cpu_count()} (shared with other jobs while this runs: timings are noisy; peers are measured "
-          f"in the same run), numba threads {numba.get_num_threads()}, load average {os.getloadavg()[0]:.2f}")
+          f"in the same run), numba threads {numba.get_num_threads()}, OMP_NUM_THREADS (Open3D's peers) "
+          f"{os.environ.get('OMP_NUM_THREADS', 'unset: all cores')}, load average {os.getloadavg()[0]:.2f}")
     todo = ["synthetic", "livingroom"] if args.data == "all" else [args.data]
     todo = [t for name in todo for t in ([f"synthetic:{r}" for r in args.rooms] if name == "synthetic" else [name])]
     for name in todo:

@@ -7,8 +7,11 @@ Why the depth camera: tracking and TSDF fusion need depth at full fidelity; colo
 
 from __future__ import annotations
 
+import queue
+import threading
+import time
 from dataclasses import dataclass
-from typing import Optional
+from typing import Iterable, Iterator, Optional, TypeVar
 
 import numpy as np
 
@@ -16,6 +19,8 @@ from tasks.camera import is_rigid
 from tasks.sequence import Frame, RGBDSequence
 
 VERSION = "1"
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -102,3 +107,69 @@ def check_frame(seq: RGBDSequence, frame: Frame) -> CheckedFrame:
     color, labels, instances = register_to_depth(seq, frame)
     problem = None if np.any(depth > 0) else "depth has no valid pixel (all zero)"
     return CheckedFrame(color, depth, gt_pose, labels, instances, problem, pose_problem)
+
+
+def prefetch(items: Iterable[T], size: int = 4, stats: Optional[dict] = None) -> Iterator[T]:
+    """``items`` read ahead in a background thread, at most ``size`` items ahead (bounded memory).
+
+    Takes frame reading and decoding (Zarr's zstd, PNG/JPEG) off the consumer's critical path:
+    the consumer (a tracker, a fusion loop) gets each item when it asks for it if the reader kept
+    up. ``size`` <= 0 iterates ``items`` in the caller's thread. An exception of the reader is
+    raised in the consumer at the item where it happened; closing the returned iterator early
+    stops the reader. ``items`` is consumed from one other thread only, so a plain generator over
+    a store is fine. ``stats`` (optional) gets ``read_s`` / ``read_cpu_s`` (the reader thread's
+    wall and CPU time producing items) and ``wait_s`` (the consumer's time blocked on the reader:
+    what the reading still costs the critical path).
+    """
+    if size <= 0:
+        yield from items
+        return
+    q: queue.Queue = queue.Queue(maxsize=size)
+    stop = threading.Event()
+    st = stats if stats is not None else {}
+    st.update(read_s=0.0, read_cpu_s=0.0, wait_s=0.0)
+
+    def put(x) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(x, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run() -> None:
+        c0, t0 = time.thread_time(), time.perf_counter()
+        try:
+            it = iter(items)
+            while True:
+                t1 = time.perf_counter()
+                try:
+                    x = next(it)
+                except StopIteration:
+                    break
+                st["read_s"] += time.perf_counter() - t1
+                if not put((0, x)):
+                    return
+            put((1, None))
+        except BaseException as e:  # handed to the consumer
+            put((2, e))
+        finally:
+            st["read_cpu_s"] = time.thread_time() - c0
+            st["reader_wall_s"] = time.perf_counter() - t0
+
+    th = threading.Thread(target=run, name="prefetch", daemon=True)
+    th.start()
+    try:
+        while True:
+            t0 = time.perf_counter()
+            kind, x = q.get()
+            st["wait_s"] += time.perf_counter() - t0
+            if kind == 1:
+                break
+            if kind == 2:
+                raise x
+            yield x
+    finally:
+        stop.set()
+        th.join()

@@ -316,3 +316,106 @@ def unpack_normal_equations(rows):
     stats[3] = s[30]
     stats[4] = s[31]
     return Hm, g, stats
+
+
+@njit(**OPTS)
+def se3_exp_left(xi, T):
+    """exp(xi) @ T for a twist xi = (translation, rotation) (the left update of the kernels), the
+    same formula as ``tasks.icp_tracker._se3_exp``."""
+    vx, vy, vz, wx, wy, wz = xi[0], xi[1], xi[2], xi[3], xi[4], xi[5]
+    th2 = wx * wx + wy * wy + wz * wz
+    th = np.sqrt(th2)
+    if th < 1e-10:
+        A, B, C = 1.0, 0.5, 1.0 / 6.0
+    else:
+        A = np.sin(th) / th
+        B = (1.0 - np.cos(th)) / th2
+        C = (th - np.sin(th)) / (th2 * th)
+    W = np.zeros((3, 3))
+    W[0, 1], W[0, 2], W[1, 0], W[1, 2], W[2, 0], W[2, 1] = -wz, wy, wz, -wx, -wy, wx
+    W2 = W @ W
+    E = np.eye(4)
+    v = np.array([vx, vy, vz])
+    for a in range(3):
+        for b in range(3):
+            E[a, b] += A * W[a, b] + B * W2[a, b]
+        E[a, 3] = v[a] + B * (W[a, 0] * v[0] + W[a, 1] * v[1] + W[a, 2] * v[2]) + C * (
+            W2[a, 0] * v[0] + W2[a, 1] * v[1] + W2[a, 2] * v[2]
+        )
+    return E @ T
+
+
+@njit(**OPTS)
+def solve_spd6(A, b):
+    """x with A x = b for a symmetric positive definite 6x6 A by Cholesky; (x, False) when A is
+    not positive definite (or not finite)."""
+    L = np.zeros((6, 6))
+    for i in range(6):
+        for j in range(i + 1):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0.0:  # also catches NaN
+                    return np.zeros(6), False
+                L[i, i] = np.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    y = np.zeros(6)
+    for i in range(6):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    x = np.zeros(6)
+    for i in range(5, -1, -1):
+        s = y[i]
+        for k in range(i + 1, 6):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    return x, True
+
+
+@njit(**OPTS)
+def icp_gauss_newton(
+    srcV, srcN, n_shift, refV, refN, fx, fy, cx, cy, T, max_dist, min_normal_cos, huber, weight_power, stride,
+    rows_out, iterations, eps, min_pairs
+):
+    """Up to ``iterations`` Gauss-Newton steps of point-to-plane ICP at one pyramid level, all in
+    compiled code (the Python loop around ``icp_normal_equations`` cost ~0.1 ms per step): per
+    step the normal equations at ``T`` (``icp_normal_equations``), the damped solve
+    ``(H + (1e-9 tr H + 1e-12) I) xi = -g`` and ``T <- exp(xi) T``; stops once max |xi| < ``eps``.
+
+    Returns (T, H, g, stats, steps, status): H, g and stats (``unpack_normal_equations``) of the
+    last step's linearisation; status 0 = ok, 1 = fewer than ``min_pairs`` ICP pairs (T is the
+    transform where that happened), 2 = the normal equations are singular."""
+    Hm = np.zeros((6, 6))
+    g = np.zeros(6)
+    stats = np.zeros(6)
+    T = T.copy()
+    steps = 0
+    for it in range(iterations):
+        icp_normal_equations(
+            srcV, srcN, n_shift, refV, refN, fx, fy, cx, cy, T, max_dist, min_normal_cos, huber, weight_power,
+            stride, rows_out,
+        )
+        Hm, g, stats = unpack_normal_equations(rows_out)
+        steps += 1
+        if stats[1] < min_pairs:
+            return T, Hm, g, stats, steps, 1
+        tr = 0.0
+        for a in range(6):
+            tr += Hm[a, a]
+        A = Hm.copy()
+        for a in range(6):
+            A[a, a] += 1e-9 * tr + 1e-12
+        xi, ok = solve_spd6(A, -g)
+        if not ok:
+            return T, Hm, g, stats, steps, 2
+        T = se3_exp_left(xi, T)
+        m = 0.0
+        for a in range(6):
+            m = max(m, abs(xi[a]))
+        if m < eps:
+            break
+    return T, Hm, g, stats, steps, 0

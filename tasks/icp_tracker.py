@@ -7,11 +7,14 @@ axes, pixel centres at integer coordinates, z-depth in metres with 0 = invalid).
 Per frame:
 
 1. Pyramid (``tasks.icp_frames``): edge-preserving 2x2 depth averaging, 640x480 -> 320x240 ->
-   160x120 -> 80x60 by default; vertex and normal maps per level (normals from central
+   160x120 -> 80x60 by default (``finest_downsample`` -1 with ``finest_width`` 160: 160x120 ->
+   40x30, a third of the time); vertex and normal maps per level (normals from central
    differences). The finest normals are made only for frames that become keyframes.
 2. Gauss-Newton on SE(3), coarse to fine, registering the frame (source) to the current keyframe
    (reference): projective data association, point-to-plane residuals, Huber x (1/z)^2 weights,
-   normal-agreement gate, a 6x6 normal equation summed per image row by a numba kernel. Optional
+   normal-agreement gate, a 6x6 normal equation summed per image row by a numba kernel; a level
+   stops once the update is below ``convergence_eps``, and a depth-only level runs its whole
+   Gauss-Newton loop (sums, Cholesky solve, SE(3) update) in one compiled call. Optional
    terms: photometric (``photometric_weight``), a Manhattan rotation prior (``manhattan_weight``)
    and plane-to-plane constraints between the frame's and the keyframe's dominant planes
    (``plane_weight``; both in ``tasks.icp_structure``); all off by default because
@@ -66,9 +69,11 @@ from tasks.relocalisation import Features, RelocalisationParams
 from tasks import relocalisation as reloc
 from tasks.tracking import TrackingResult, rotation_deg
 
-VERSION = "3"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
+VERSION = "4"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
 # 3: old keyframes keep coarse pyramid levels only (relocalisation's ICP check runs on them);
 #    free-space and measured-velocity deviation checks (frames that slid along a symmetric surface)
+# 4: convergence_eps 2e-4, depth-only levels in one compiled call (icp_kernels.icp_gauss_newton),
+#    finest_downsample -1 / finest_width (an optional 160x120 finest level for 640x480 input)
 
 
 @dataclass(frozen=True)
@@ -76,7 +81,12 @@ class ICPParams:
     """Settings of ``track_icp``; sequences are per pyramid level, coarse to fine."""
 
     pyramid_levels: int = 3  # ICP levels (finest first built, each half the size of the one above)
-    finest_downsample: int = 1  # 2x2 halvings from the input to the finest level (640 -> 320 wide)
+    # 2x2 halvings from the input to the finest level (1: 640x480 is tracked at 320x240); -1: as many
+    # as bring the width to finest_width or below. A 160x120 finest level (-1 with 160) takes a third
+    # of the time and was as accurate on the 300-frame benchmark rooms (0.27-0.44 vs 0.27-0.73 mm
+    # ATE) but drifted twice as much over 1000 frames (1.99 vs 0.92 mm): not the default (DESIGN.md).
+    finest_downsample: int = 1
+    finest_width: int = 160
     iterations: tuple[int, ...] = (10, 6, 4)  # Gauss-Newton steps per level, coarse to fine (upper bound)
     max_dist_m: tuple[float, ...] = (0.10, 0.05, 0.025)  # point-to-plane gate per level, metres
     source_stride: tuple[int, ...] = (1, 1, 1)  # use every n-th source row and column per level
@@ -90,7 +100,7 @@ class ICPParams:
     photometric_huber: float = 0.1  # Huber threshold of intensity residuals (intensity in [0, 1])
     photometric_min_gradient: float = 0.01  # skip pixels whose reference gradient is below (per pixel)
     photometric_max_depth_diff_m: float = 0.05  # occlusion gate of the intensity term
-    convergence_eps: float = 5e-5  # stop a level when the update is below (metres and radians)
+    convergence_eps: float = 2e-4  # stop a level when the update is below (metres and radians; 5e-5 until v4: same ATE, 1.5x the time)
     keyframe_translation_m: float = 0.20  # new keyframe after this much motion from the keyframe ...
     keyframe_rotation_deg: float = 20.0  # ... or this much rotation ...
     keyframe_min_overlap: float = 0.5  # ... or when fewer source pixels than this share land on the keyframe
@@ -127,8 +137,8 @@ class ICPParams:
             elif isinstance(value, bool):  # `loop_closure: true` is short for enabled
                 object.__setattr__(self, name, cls(enabled=value))
         n = self.pyramid_levels
-        if n < 1 or self.finest_downsample < 0:
-            raise ValueError("pyramid_levels must be >= 1 and finest_downsample >= 0")
+        if n < 1 or self.finest_downsample < -1 or self.finest_width < 1:
+            raise ValueError("pyramid_levels must be >= 1, finest_downsample >= -1 (-1: auto) and finest_width >= 1")
         for name in ("iterations", "max_dist_m", "source_stride"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"ICPParams.{name} needs one value per pyramid level ({n}), got {getattr(self, name)}")
@@ -241,12 +251,18 @@ class ICPTracker:
         self.relocalised = False  # whether the last frame was relocalised
         self.num_relocalised = 0
         self._keep = params.loop_closure.enabled or params.relocalisation.enabled
+        self.finest_downsample = params.finest_downsample
+        if self.finest_downsample < 0:  # auto: halve until the width is at most finest_width
+            self.finest_downsample, w = 0, camera.width
+            while w > params.finest_width and w // 2 >= 8:
+                w, self.finest_downsample = w // 2, self.finest_downsample + 1
+        self._compiled_levels = True  # depth-only levels in one numba call (False: the Python loop, for comparisons)
 
     def prepare(self, color: Optional[np.ndarray], depth: np.ndarray) -> FramePyramid:
         """The pyramid (vertex, normal and, for the photometric term, intensity maps) of a frame."""
         p = self.params
         return build_pyramid(
-            color, depth, self.camera, p.pyramid_levels, p.finest_downsample, p.depth_min_m, p.depth_max_m,
+            color, depth, self.camera, p.pyramid_levels, self.finest_downsample, p.depth_min_m, p.depth_max_m,
             p.edge_rel_diff, p.photometric_weight > 0,
         )
 
@@ -293,6 +309,20 @@ class ICPTracker:
             stride = int(p.source_stride[k])
             rows = self._rows_buffer(("g", li, stride), (s.V.shape[0] + stride - 1) // stride)
             rows_p = self._rows_buffer(("p", li, stride), rows.shape[0]) if p.photometric_weight > 0 else None
+            manhattan_on = R_wr is not None and self.manhattan is not None and p.manhattan_weight > 0
+            if self._compiled_levels and rows_p is None and not (li == 0 and (manhattan_on or (src_planes and ref_planes))):
+                # Depth-only level: the whole Gauss-Newton loop in one compiled call.
+                T, Hm, g, stats, _, status = K.icp_gauss_newton(
+                    s.V, sN, shift, r.V, r.N, r.fx, r.fy, r.cx, r.cy, T, float(p.max_dist_m[k]),
+                    float(p.min_normal_cos), float(p.huber_m), float(p.depth_weight_power), stride, rows,
+                    int(p.iterations[k]), float(p.convergence_eps), 12.0,
+                )
+                if status == 1:
+                    why = f"only {int(stats[1])} ICP pairs at level {li}"
+                    return _Registration(T, 0.0, 0.0, float("inf"), 0.0, False, why)
+                if status == 2:
+                    return _Registration(T, 0.0, 0.0, float("inf"), 0.0, False, "singular normal equations")
+                continue
             for it in range(p.iterations[k]):
                 K.icp_normal_equations(
                     s.V, sN, shift, r.V, r.N, r.fx, r.fy, r.cx, r.cy, T, float(p.max_dist_m[k]),
@@ -616,8 +646,12 @@ def track_icp(
     camera: PinholeCamera,
     params: ICPParams = ICPParams(),
     progress: Optional[Callable[[int], None]] = None,
+    prefetch: int = 4,
 ) -> TrackingResult:
     """Track ``frames`` = iterable of (valid, color uint8 HxWx3, depth float32 metres) by ICP.
+
+    ``frames`` is read ``prefetch`` frames ahead in a background thread (``tasks.frames.prefetch``:
+    decoding off the tracker's critical path; 0 = read in this thread).
 
     Returns a ``tasks.tracking.TrackingResult``: poses (N, 4, 4) camera-to-world with the first
     usable frame at identity, NaN for invalid frames (and frames before the first usable one);
@@ -637,7 +671,9 @@ def track_icp(
     fitness = np.zeros(num_frames)
     notes: list[str] = []
     started = False
-    for i, (valid, color, depth) in enumerate(frames):
+    from tasks.frames import prefetch as read_ahead
+
+    for i, (valid, color, depth) in enumerate(read_ahead(frames, prefetch)):
         if i >= num_frames:
             raise ValueError(f"icp tracker: more frames than num_frames={num_frames}")
         t0 = time.perf_counter()

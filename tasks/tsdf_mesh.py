@@ -126,13 +126,17 @@ def fuse_tsdf(
     camera: PinholeCamera,
     params: TSDFParams = TSDFParams(),
     progress: Optional[Callable[[int], None]] = None,
+    prefetch: int = 4,
 ) -> FusionResult:
     """Fuse ``frames`` = iterable of (pose camera-to-world 4x4, color uint8, depth float32 m) and mesh.
 
-    Frames whose pose is not finite are skipped (counted by the caller).
+    Frames whose pose is not finite are skipped (counted by the caller). ``frames`` is read
+    ``prefetch`` frames ahead in a background thread (``tasks.frames.prefetch``; 0 = in this thread).
     """
+    from tasks.frames import prefetch as read_ahead
+
     volume = TSDFVolume(camera, params)
-    for pose, color, depth in frames:
+    for pose, color, depth in read_ahead(frames, prefetch):
         if progress:
             progress(1)
         volume.integrate(pose, color, depth)

@@ -92,7 +92,8 @@ def test_tracker_is_given_colour_and_depth_only():
     # The interface has no way to receive poses: frames are (valid, colour, depth) and the
     # stateful tracker's step takes colour and depth.
     assert list(inspect.signature(ICPTracker.track).parameters) == ["self", "color", "depth"]
-    assert list(inspect.signature(track_icp).parameters) == ["frames", "num_frames", "camera", "params", "progress"]
+    assert list(inspect.signature(track_icp).parameters) == ["frames", "num_frames", "camera", "params", "progress",
+                                                                "prefetch"]
 
 
 def test_invalid_frames_get_nan_poses(sequence):

@@ -54,3 +54,41 @@ def test_an_imported_trajectory_is_associated_by_timestamp():
 def test_an_index_aligned_trajectory_must_match_the_frame_count():
     with pytest.raises(ValueError, match="3 poses but the sequence has 5 frames"):
         poses_from_trajectory(np.arange(5.0), None, np.tile(np.eye(4), (3, 1, 1)), source="pose/")
+
+
+def test_prefetch_keeps_order_raises_and_stops_early():
+    import threading
+
+    import pytest
+
+    from tasks.frames import prefetch
+
+    stats: dict = {}
+    assert list(prefetch(iter(range(50)), 3, stats)) == list(range(50))
+    assert stats["read_s"] >= 0 and stats["wait_s"] >= 0
+    assert list(prefetch(range(5), 0)) == list(range(5))  # size 0: in the caller's thread
+
+    def failing():
+        yield 1
+        raise KeyError("frame 2 is missing")
+
+    it = prefetch(failing(), 2)
+    assert next(it) == 1
+    with pytest.raises(KeyError, match="frame 2"):
+        next(it)
+
+    produced = []
+
+    def endless():
+        i = 0
+        while True:
+            produced.append(i)
+            yield i
+            i += 1
+
+    before = threading.active_count()
+    it = prefetch(endless(), 4)
+    assert [next(it) for _ in range(3)] == [0, 1, 2]
+    it.close()  # the reader stops: at most size + 2 items were read
+    assert threading.active_count() == before
+    assert len(produced) <= 3 + 4 + 2
