@@ -25,6 +25,11 @@ columns) pools the confusions over seeds too.
 Training uses ``conf/train.yaml``'s ``train.augment`` (rotation, scale, colour jitter / drop,
 random view count; ``tasks.nn.training.Augment``), in folders ``<preset>-seed<s>-aug``;
 ``--no-augment`` trains without it (folders ``<preset>-seed<s>``, those of earlier runs).
+``--lr-schedule`` (default ``train.lr_schedule``) other than constant adds ``-<schedule><epochs>``
+to the folder (such a run is tied to its epoch count). ``--network small-fine`` ablates the
+network with the finest-level route of the views (``SPBlockConfig.fine_route``); its 3D variant
+``small-fine-3d`` is the same 3D branch as ``small-3d``. ``--test-views`` gives the network more
+(or fewer) views per held-out scene than it trained with (label fusion fuses every keyframe).
 
 Everything is cached in the store (scenes, network steps) and in ``--out`` (one training folder
 per variant and seed, resumed when present), so a rerun only recomputes what changed.
@@ -66,7 +71,12 @@ def parse_args(argv=None):
     p.add_argument("--network", default="small", help="preset (the 3D variant uses <preset>-3d)")
     p.add_argument("--epochs", type=int, default=60)
     p.add_argument("--num-views", type=int, default=5)
+    p.add_argument("--test-views", type=int, default=None,
+                   help="views per held-out scene for the network (default: --num-views); label "
+                        "fusion always fuses every keyframe")
     p.add_argument("--overrides", nargs="*", default=[], help="extra config overrides for every scene")
+    p.add_argument("--lr-schedule", default=None, help="constant | poly | cosine (default: "
+                   "conf/train.yaml's train.lr_schedule)")
     p.add_argument("--no-augment", action="store_true",
                    help="train without conf/train.yaml's train.augment (the runs before it)")
     p.add_argument("--out", default=os.path.join(ROOT, "outputs", "ablation"))
@@ -78,17 +88,20 @@ def train_variant(cfg, samples, preset: str, seed: int, args) -> str:
     augment = Augment() if args.no_augment else augment_params(cfg.train.get("augment"))
     # augmented runs get their own folders: a folder written without augmentation stays resumable
     suffix = "" if augment == Augment() else "-aug"
+    schedule = args.lr_schedule or str(cfg.train.get("lr_schedule", "constant"))
+    if schedule != "constant":
+        suffix += f"-{schedule}{args.epochs}"
     folder = os.path.join(args.out, f"{preset}-seed{seed}{suffix}")
     path = os.path.join(folder, "model.pt")
     params = TrainParams(epochs=args.epochs, num_views=args.num_views, seed=seed,
                          lr=float(cfg.train.lr), momentum=float(cfg.train.momentum),
                          weight_decay=float(cfg.train.weight_decay), checkpoint_every=20,
-                         progress=False, augment=augment)
+                         progress=False, augment=augment, lr_schedule=schedule)
     t0 = time.perf_counter()
     res = train(network_config(preset), samples, [], params, folder, resume=True)
     save_checkpoint(path, res.model, network_config(preset),
                     {"train_seeds": list(args.train_seeds), "seed": seed, "epochs": args.epochs,
-                     "augment": dataclasses.asdict(augment)})
+                     "augment": dataclasses.asdict(augment), "lr_schedule": schedule})
     print(f"  trained {preset} seed {seed}: final loss {res.metrics['train_loss'].iloc[-1]:.4f} "
           f"({time.perf_counter() - t0:.0f} s)", flush=True)
     return path
@@ -115,6 +128,7 @@ def main(argv=None) -> None:
     samples = build_samples(cfg, args.train_seeds, network_config(args.network),
                             os.path.join(args.out, "train_scenes"))
     pooled: dict[str, dict[int, np.ndarray]] = {v: {} for v in ORDER}
+    test_views = args.num_views if args.test_views is None else args.test_views
     for seed in args.seeds:
         ckpt_3d = train_variant(cfg, samples, f"{args.network}-3d", seed, args)
         ckpt_2d = train_variant(cfg, samples, args.network, seed, args)
@@ -124,7 +138,7 @@ def main(argv=None) -> None:
             masks = MASKS.get(variant, "consistent")
             pooled[variant][seed] = sum(
                 test_confusion(test_cfg, s, {"network.checkpoint": ckpt, "network.masks": masks,
-                                             "network.num_views": args.num_views},
+                                             "network.num_views": test_views},
                                "net_score", args.out) for s in args.test_seeds)
     lf = sum(test_confusion(test_cfg, s, {}, "labels", args.out) for s in args.test_seeds)
     pooled["labelfusion"] = {seed: lf for seed in args.seeds}
@@ -144,7 +158,8 @@ def main(argv=None) -> None:
     per_class.to_csv(os.path.join(args.out, "ablation_per_class_iou.csv"))
     print(f"\n{len(args.train_seeds)} training scenes (seeds {args.train_seeds[0]}..), "
           f"{len(args.test_seeds)} held-out (seeds {args.test_seeds[0]}..), preset {args.network}, "
-          f"{args.epochs} epochs, {args.num_views} views, training seeds {args.seeds}")
+          f"{args.epochs} epochs, {args.num_views} views ({test_views} when testing), "
+          f"training seeds {args.seeds}")
     print(table.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
     print("\nper-class IoU % (Table II layout; confusions pooled over held-out scenes and seeds)")
     print(per_class.to_string())

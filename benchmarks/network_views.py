@@ -14,7 +14,10 @@ keyframes (as validation in ``tasks.nn.training``), on the voxels with a target:
   views (``tasks.semantic_metrics`` rules).
 
     .venv/bin/python benchmarks/network_views.py checkpoints/synthetic_small.pt other.pt \
-        --seeds 2000 2001 2002 2003 2004
+        --seeds 2000 2001 2002 2003 2004 [--untrained small-fine]
+
+``--untrained PRESET`` adds a freshly initialised network of that preset (torch seed 0): with
+``small-fine`` (``fine_init``) that is the pixel lookup the training starts from.
 
 Scenes are read back from the store (``reconstruct`` with ``network.checkpoint=null`` and
 ``segmenter.backend=none``: only the frames, poses and TSDF the samples need). One torch thread.
@@ -38,7 +41,7 @@ from tasks import semantic_metrics as sm  # noqa: E402
 from tasks.nn.checkpoints import load_model  # noqa: E402
 from tasks.nn.network_config import network_config  # noqa: E402
 from tasks.nn.scene_inputs import nyu40_to_train_ids  # noqa: E402
-from tasks.nn.sp_block import project_to_view, voxel_centres  # noqa: E402
+from tasks.nn.sp_block import SemanticReconNet, project_to_view, voxel_centres  # noqa: E402
 from tasks.nn.training import collate, scene_views, voxel_confusion  # noqa: E402
 
 
@@ -65,7 +68,8 @@ def pixel_lookup(sample, views, config) -> tuple[np.ndarray, np.ndarray]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("checkpoints", nargs="+", help="tasks/nn/checkpoints.py files")
+    p.add_argument("checkpoints", nargs="*", help="tasks/nn/checkpoints.py files")
+    p.add_argument("--untrained", nargs="*", default=[], help="presets to add, freshly initialised")
     p.add_argument("--seeds", type=int, nargs="+", default=[2000, 2001, 2002, 2003, 2004])
     p.add_argument("--num-views", type=int, default=5)
     p.add_argument("--network", default="small", help="preset the scenes are voxelised for")
@@ -80,7 +84,14 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     samples = build_samples(cfg, args.seeds, net, args.out)
     print(f"scenes read in {time.perf_counter() - t0:.1f} s")
-    models = [(os.path.basename(c), load_model(c)[0]) for c in args.checkpoints]
+    names = [os.path.basename(c) for c in args.checkpoints]
+    if len(set(names)) < len(names):  # e.g. several runs' model.pt: name them by their folder
+        names = [os.path.join(os.path.basename(os.path.dirname(os.path.abspath(c))), n)
+                 for c, n in zip(args.checkpoints, names)]
+    models = [(n, load_model(c)[0]) for n, c in zip(names, args.checkpoints)]
+    for preset in args.untrained:
+        torch.manual_seed(0)
+        models.append((f"untrained:{preset}", SemanticReconNet(network_config(preset)).eval()))
     rows, pooled = [], {name: np.zeros((20, 21), np.int64) for name, _ in models}
     for seed, s in zip(args.seeds, samples):
         t = np.asarray(s.targets)

@@ -23,6 +23,8 @@ train:
   network: small             # preset of tasks/nn/network_config.py (a -3d suffix: 3D branch only)
   epochs: 10
   lr: 0.01                   # SGD, as the paper
+  lr_schedule: constant      # constant (the paper) | poly (lr (1 - i/T)^0.9) | cosine, over T = all
+                             # iterations; a non-constant schedule ties a resumed run to train.epochs
   momentum: 0.9
   weight_decay: 0.0001
   batch_scenes: 1            # scenes per iteration

@@ -18,7 +18,8 @@ Cache keys: the weights' file digest is in the version of every step that reads 
 so theirs holds the digest of that (a retrained checkpoint reuses them). The checkpoint's path is
 not in any key: a copy of the same file reuses everything. ``network.device`` / ``threads`` are
 not in the keys either. Arrays of a level are named by encoder level ``l`` (tensor stride 2**l):
-``_l4`` holds pyramid level L1, ..., ``_l1`` L4.
+``_l4`` holds pyramid level L1, ..., ``_l1`` L4; ``_l0`` the finest-level route (the views'
+encoded images at the stride-1 voxels, ``SPBlockConfig.fine_route``) when the checkpoint has it.
 """
 
 from __future__ import annotations
@@ -213,7 +214,7 @@ def compute_dot(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifact
     volumes = None
     if f"rows_l{LEVELS[0]}" in pj:
         volumes = {lvl: tuple(torch.as_tensor(pj[f"{a}_l{lvl}"][:], device=device) for a in ("rows", "view", "feats"))
-                   for lvl in LEVELS}  # fmt: skip
+                   for lvl in model.sp_block.levels}  # fmt: skip
     with _torch_threads(ctx.cfg):
         pooled = model.sp_block.fuse(x, volumes)
     for lvl, f in pooled.items():
@@ -228,7 +229,8 @@ def compute_decode(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artif
         extra = None
         if model.sp_block is not None:
             dot = inputs["dot"]
-            extra = model.sp_block.extras(x, {lvl: torch.as_tensor(dot[f"pooled_l{lvl}"][:], device=device) for lvl in LEVELS})
+            levels = model.sp_block.levels  # LEVELS, then 0 with the finest-level route
+            extra = model.sp_block.extras(x, {lvl: torch.as_tensor(dot[f"pooled_l{lvl}"][:], device=device) for lvl in levels})
         logits = model.decode(x, extra).feats.float().cpu().numpy()
     voxel_labels = train_ids_to_nyu40(logits.argmax(axis=1)).astype(np.uint16)
     w.put("logits", logits)

@@ -105,7 +105,8 @@ def train_params(t: DictConfig) -> TrainParams:
                        weight_decay=float(t.weight_decay), num_views=int(t.num_views),
                        batch_scenes=int(t.batch_scenes), seed=int(t.seed),
                        checkpoint_every=int(t.checkpoint_every), progress=bool(t.progress),
-                       augment=augment_params(t.get("augment")))
+                       augment=augment_params(t.get("augment")),
+                       lr_schedule=str(t.get("lr_schedule", "constant")))
 
 
 @dataclass

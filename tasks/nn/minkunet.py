@@ -20,6 +20,9 @@ concatenation (the first conv of ``block{8-l}`` takes the wider input); level 4 
 bottleneck) feeds ``convtr4p16s2``. With ``extra_into_encoder`` the fused tensor of levels 0..3
 also feeds the next strided encoder convolution. Channels per level are fixed by
 ``MinkUNetConfig.extra_channels``; a configured level must be given in ``extra``.
+``forward(x, extra, head)``: ``head`` (a ``SparseTensor`` on ``x``'s coordinates,
+``MinkUNetConfig.head_extra_channels`` channels) is concatenated to the last decoder block's
+output, before ``final``.
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ class MinkUNetConfig:
     extra_channels: tuple[int, ...] = (0, 0, 0, 0, 0)
     extra_into_encoder: bool = False
     bn_momentum: float = 0.1
+    head_extra_channels: int = 0
 
     def __post_init__(self) -> None:
         if len(self.planes) != 8 or len(self.layers) != 8:
@@ -59,10 +63,12 @@ class MinkUNetConfig:
         if min(self.layers) < 1 or self.stem_kernel % 2 == 0:
             raise ValueError("every stage needs >= 1 block; the stem kernel must be odd")
 
-    def with_extra(self, extra_channels, into_encoder: bool | None = None) -> "MinkUNetConfig":
+    def with_extra(self, extra_channels, into_encoder: bool | None = None,
+                   head_channels: int | None = None) -> "MinkUNetConfig":
         into = self.extra_into_encoder if into_encoder is None else into_encoder
+        head = self.head_extra_channels if head_channels is None else int(head_channels)
         return replace(self, extra_channels=tuple(int(c) for c in extra_channels),
-                       extra_into_encoder=into)
+                       extra_into_encoder=into, head_extra_channels=head)
 
 
 MINKUNET_PRESETS: dict[str, MinkUNetConfig] = {
@@ -154,7 +160,7 @@ class MinkUNet(nn.Module):
             setattr(self, f"bntr{i}", SparseBatchNorm(p[i], momentum=m))
             setattr(self, f"block{i + 1}", make_layer(p[i] + skip[3 - j], p[i], n[i], m))
             up_in = p[i]
-        self.final = SubMConv3d(p[7], cfg.num_classes, 1, bias=True)
+        self.final = SubMConv3d(p[7] + cfg.head_extra_channels, cfg.num_classes, 1, bias=True)
 
     @property
     def level_channels(self) -> tuple[int, ...]:
@@ -162,8 +168,10 @@ class MinkUNet(nn.Module):
         c = self.config
         return (c.init_dim, *c.planes[:4])
 
-    def _fuse(self, level: int, out: SparseTensor, extra) -> SparseTensor:
-        want = self.config.extra_channels[level]
+    def _fuse(self, level, out: SparseTensor, extra) -> SparseTensor:
+        """``out`` with ``extra[level]`` concatenated (``level`` 0..4, or "head")."""
+        c = self.config
+        want = c.head_extra_channels if level == "head" else c.extra_channels[level]
         if want == 0:
             if extra is not None and level in extra:
                 raise ValueError(f"extra features given for level {level}, but the network "
@@ -195,17 +203,19 @@ class MinkUNet(nn.Module):
             levels.append(self._fuse(i, out, extra))
         return levels
 
-    def decode(self, levels: list[SparseTensor]) -> SparseTensor:
+    def decode(self, levels: list[SparseTensor], head: SparseTensor | None = None
+               ) -> SparseTensor:
         out = levels[4]
         for j, i in enumerate(range(4, 8)):
             out = getattr(self, f"convtr{i}p{2 ** (4 - j)}s2")(out)
             out = self.relu(getattr(self, f"bntr{i}")(out))
             out = getattr(self, f"block{i + 1}")(sparse_cat(out, levels[3 - j]))
+        out = self._fuse("head", out, None if head is None else {"head": head})
         return self.final(out)
 
-    def forward(self, x: SparseTensor, extra: dict[int, SparseTensor] | None = None
-                ) -> SparseTensor:
-        return self.decode(self.encode(x, extra))
+    def forward(self, x: SparseTensor, extra: dict[int, SparseTensor] | None = None,
+                head: SparseTensor | None = None) -> SparseTensor:
+        return self.decode(self.encode(x, extra), head)
 
 
 def count_parameters(module: nn.Module) -> int:

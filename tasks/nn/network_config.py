@@ -7,7 +7,9 @@
   voxels, MinkUNet34C 3D branch, 20 ScanNet classes;
 * ``mid``: a CPU-sized middle (ResNet-18 at half width, MinkUNet14-like at half width);
 * ``tiny``: for tests and CPU training on a 2-core machine (48x64 images, 10 cm voxels);
-* ``small``: tiny's widths at 5 cm voxels and 120x160 images (``checkpoints/synthetic_small.pt``);
+* ``small``: tiny's widths at 5 cm voxels and 120x160 images;
+* ``small-fine``: ``small`` with the finest-level route of the views on (``SPBlockConfig.fine_route``,
+  beyond the paper; ``checkpoints/synthetic_small.pt``);
 * a ``-3d`` suffix (``paper-3d``, ...) gives the same network's 3D branch alone (MinkUNet, no
   SP-Block), the ablation baseline.
 
@@ -24,6 +26,8 @@ from tasks.nn.minkunet import MinkUNetConfig, minkunet_config
 from tasks.nn.resnet18_pyramid import PyramidConfig, semantic_channels
 
 PAPER_LEVELS = (1, 2, 3, 4)
+FINE_ROUTES = ("none", "head", "skip")
+FINE_LEVEL = 0  # the key of the finest-level route's features among the SP-Block's levels
 
 
 def encoder_level(paper_level: int) -> int:
@@ -47,6 +51,18 @@ class SPBlockConfig:
     the image resampled to its size: ``s = h_l / H``, ``cx' = (cx + 0.5) s - 0.5``) or
     ``"stride"`` (the receptive-field centre of pixel i of a stride-S map of zero-padded odd
     convolutions is image pixel S i: ``s = 1 / S``, ``cx' = cx s``).
+    ``fine_route`` (beyond the paper, ``"none"`` in the ``paper`` preset): the views' encoded
+    semantic input (the pyramid's input image, C channels) also reaches the stride-1 voxels.
+    Each voxel in view k's B_k (the rule above at stride 1) takes the encoding of the pixel its
+    centre projects to; over the views that see it, the mean and the max of those rows and the
+    count of seeing views make ``2 C + 1`` features (0 where no view sees it), with no learned
+    weights. ``"head"``: concatenated to the decoder's last features, before the 1x1
+    classifier; ``"skip"``: concatenated to MinkUNet encoder level 0 (the stem output), so the
+    last decoder block's 3x3x3 convolutions see it. ``fine_init`` (``"head"`` with the one-hot
+    encoding only; 0: off): the classifier's weights on the route start as the NYU40 ->
+    ScanNet-20 map times ``fine_init`` on the mean channels (the route's other weights 0), so
+    a fresh network starts from the pixel lookup instead of learning it from the few voxels of
+    each rare class.
     """
 
     pyramid: PyramidConfig = field(default_factory=PyramidConfig)
@@ -60,14 +76,20 @@ class SPBlockConfig:
     sampling: str = "bilinear"
     alignment: str = "resize"
     bn_momentum: float = 0.1
+    fine_route: str = "none"
+    fine_init: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.fine_route not in FINE_ROUTES:
+            raise ValueError(f"fine_route must be one of {FINE_ROUTES}, got {self.fine_route!r}")
         if len(self.dot_channels) != 4:
             raise ValueError("dot_channels needs 4 entries (L1..L4)")
         if self.sampling not in ("bilinear", "nearest"):
             raise ValueError(f"sampling must be bilinear or nearest, got {self.sampling!r}")
         if self.alignment not in ("resize", "stride"):
             raise ValueError(f"alignment must be resize or stride, got {self.alignment!r}")
+        if self.fine_init and self.fine_route != "head":
+            raise ValueError("fine_init needs fine_route='head'")
         if self.voxel_size <= 0 or self.dot_layers < 1:
             raise ValueError("voxel_size must be > 0 and dot_layers >= 1")
 
@@ -97,24 +119,48 @@ class NetworkConfig:
         return self.sp_block.pyramid.image_size
 
     @property
+    def fine_route(self) -> str:
+        """The finest-level route of the views (``"none"`` for the 3D branch alone)."""
+        return self.sp_block.fine_route if self.use_2d else "none"
+
+    @property
+    def fine_channels(self) -> int:
+        """Features of the finest-level route: mean and max of the C-channel encoding + count."""
+        return 0 if self.fine_route == "none" else 2 * self.sp_block.pyramid.in_channels + 1
+
+    @property
     def extra_channels(self) -> tuple[int, ...]:
         """Channels the SP-Block adds per encoder level 0..4."""
         out = [0] * 5
         if self.use_2d:
             for i, c in zip(PAPER_LEVELS, self.sp_block.dot_channels):
                 out[encoder_level(i)] = c
+        if self.fine_route == "skip":
+            out[FINE_LEVEL] = self.fine_channels
         return tuple(out)
+
+    @property
+    def head_channels(self) -> int:
+        """Channels the SP-Block adds before the classifier."""
+        return self.fine_channels if self.fine_route == "head" else 0
 
 
 def _preset(name: str, unet: str, width: int, pyr: tuple, dot: tuple, voxel: float,
-            image: tuple, in_channels: int = 3, num_classes: int = 20) -> NetworkConfig:
+            image: tuple, in_channels: int = 3, num_classes: int = 20,
+            fine_route: str = "none", fine_init: float = 0.0) -> NetworkConfig:
     return NetworkConfig(
         name=name,
         minkunet=minkunet_config(unet, in_channels=in_channels, num_classes=num_classes),
         sp_block=SPBlockConfig(pyramid=PyramidConfig(in_channels=semantic_channels("onehot"),
                                                      base_width=width, channels=pyr,
                                                      image_size=image),
-                               dot_channels=dot, voxel_size=voxel))
+                               dot_channels=dot, voxel_size=voxel, fine_route=fine_route,
+                               fine_init=fine_init))
+
+
+def _small_fine(name: str, route: str, init: float) -> NetworkConfig:
+    return _preset(name, "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.05, (120, 160),
+                   fine_route=route, fine_init=init)
 
 
 NETWORK_PRESETS: dict[str, NetworkConfig] = {
@@ -125,11 +171,18 @@ NETWORK_PRESETS: dict[str, NetworkConfig] = {
     # the shipped CPU checkpoint: tiny's widths at the paper's 5 cm voxels and 120x160 images
     # (the demo's 640x480 over 4 per side; tiny's 48x64 is over 10)
     "small": _preset("small", "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.05, (120, 160)),
+    # small + the views' encoding at the finest voxels (beyond the paper): before the classifier,
+    # its weights there started at the NYU40 -> ScanNet-20 map (small-fine); the same from random
+    # weights (small-fine-rand); into the last decoder block (small-fine-skip)
+    "small-fine": _small_fine("small-fine", "head", 4.0),
+    "small-fine-rand": _small_fine("small-fine-rand", "head", 0.0),
+    "small-fine-skip": _small_fine("small-fine-skip", "skip", 0.0),
 }
 
 
 def network_config(name: str, **overrides) -> NetworkConfig:
-    """A preset by name (``paper``, ``mid``, ``tiny``, ``small``; ``-3d`` suffix: 3D branch only), fields
+    """A preset by name (``paper``, ``mid``, ``tiny``, ``small``, ``small-fine``, ...; ``-3d``
+    suffix: 3D branch only), fields
     overridden by keyword (e.g. ``minkunet=minkunet_config("minkunet18a")``)."""
     key = name.lower()
     three_d = key.endswith("-3d")
@@ -143,5 +196,5 @@ def network_config(name: str, **overrides) -> NetworkConfig:
     return replace(cfg, **overrides)
 
 
-__all__ = ["NETWORK_PRESETS", "PAPER_LEVELS", "NetworkConfig", "SPBlockConfig", "encoder_level",
+__all__ = ["FINE_LEVEL", "FINE_ROUTES", "NETWORK_PRESETS", "PAPER_LEVELS", "NetworkConfig", "SPBlockConfig", "encoder_level",
            "network_config"]

@@ -35,6 +35,16 @@ separate, each concatenated to its matching encoder level (the text: "correspond
 encoders' features F_3D ... and F^V ... fused by a concatenation"), since the levels live on
 different voxel grids.
 
+(c') The finest-level route (``SPBlockConfig.fine_route``, beyond the paper, off in the ``paper``
+    preset): the views' encoded semantic images (the pyramid's input, C channels) are projected
+    into the stride-1 voxels with the same B_k rule (at stride 1: depth tolerance
+    ``depth_tolerance * voxel_size``); a voxel in B_k takes the row of the pixel ``round(u),
+    round(v)`` its centre projects to (the pixel the label test read). Over the views seeing a
+    voxel, the mean and the max of those rows and the count of seeing views give ``2 C + 1``
+    features; voxels no view sees get 0. No learned weights: the route hands the classifier
+    (``"head"``) or the last decoder block (``"skip"``) what a pixel lookup would read. It is
+    level ``FINE_LEVEL`` (0) in the stages' dicts.
+
 (d) ``SemanticReconNet(config)``: MinkUNet + SP-Block; ``forward(x, views)`` -> per-voxel
 logits (a ``SparseTensor`` on ``x``'s coordinates). ``config.use_2d=False`` builds the 3D
 branch alone (no SP-Block parameters).
@@ -56,9 +66,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from tasks.labels import SCANNET20_IDS
 from tasks.nn.minkunet import MinkUNet
-from tasks.nn.network_config import (PAPER_LEVELS, NetworkConfig, SPBlockConfig, encoder_level,
-                                     network_config)
+from tasks.nn.network_config import (FINE_LEVEL, PAPER_LEVELS, NetworkConfig, SPBlockConfig,
+                                     encoder_level, network_config)
 from tasks.nn.resnet18_pyramid import ResNet18Pyramid, encode_semantic_image
 from tasks.nn.sparse import (SparseBatchNorm, SparseReLU, SparseTensor, SubMConv3d,
                              segment_max)
@@ -192,7 +203,8 @@ def sample_features(fmap: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
 
 class SPBlock(nn.Module):
     """``forward(x, views) -> {encoder level l: SparseTensor (N_l, dot_channels) on x's
-    coordinates at stride 2**l}`` for l = 4, 3, 2, 1 (pyramid L1..L4), in ``x``'s
+    coordinates at stride 2**l}`` for l = 4, 3, 2, 1 (pyramid L1..L4) and, with the finest-level
+    route, l = 0 (stride 1, ``2 C + 1`` channels, see (c') of the module docstring), in ``x``'s
     ``CoordinateManager`` (the coarse coordinate sets are made there, once, exactly as the
     MinkUNet encoder's strided convolutions make them).
 
@@ -250,6 +262,39 @@ class SPBlock(nn.Module):
             return empty, empty, fmaps.new_zeros((0, fmaps.shape[1]))
         return torch.cat(rows), torch.cat(view), torch.cat(feats)
 
+    def fine_volume(self, coords: torch.Tensor, views: Views, origin=None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The finest-level route's per-view volume: (rows, view, feats) as ``volume``, for the
+        stride-1 voxels ``coords``, ``feats`` (M, C) the encoded image's pixel at ``round(u),
+        round(v)`` (the pixel B_k's label test read)."""
+        cfg = self.config
+        centres = voxel_centres(coords, 1, cfg.voxel_size, cfg.origin if origin is None else origin)
+        K = views.intrinsics.double()
+        rows, view, feats = [], [], []
+        for k in range(len(views)):
+            sel = (coords[:, 0] == views.batch[k]).nonzero(as_tuple=True)[0]
+            depth = None if views.depth is None else views.depth[k]
+            idx, cam = project_to_view(centres[sel], views.poses[k], K[k], views.labels[k], depth,
+                                       cfg.depth_tolerance * cfg.voxel_size, cfg.min_depth)
+            u = torch.floor(K[k, 0, 0] * cam[:, 0] / cam[:, 2] + K[k, 0, 2] + 0.5).long()
+            v = torch.floor(K[k, 1, 1] * cam[:, 1] / cam[:, 2] + K[k, 1, 2] + 0.5).long()
+            rows.append(sel[idx])
+            view.append(torch.full_like(idx, k))
+            feats.append(views.images[k][:, v, u].t())
+        if not rows:
+            empty = torch.zeros(0, dtype=torch.long, device=coords.device)
+            return empty, empty, views.images.new_zeros((0, views.images.shape[1]))
+        return torch.cat(rows), torch.cat(view), torch.cat(feats)
+
+    @staticmethod
+    def fine_pool(rows: torch.Tensor, feats: torch.Tensor, n: int) -> torch.Tensor:
+        """(n, 2 C + 1): per voxel the mean and the max of its views' rows and the count of
+        seeing views; 0 for voxels no view sees."""
+        count = feats.new_zeros(n).index_add_(0, rows, feats.new_ones(len(rows)))
+        total = feats.new_zeros((n, feats.shape[1])).index_add_(0, rows, feats)
+        mean = total / count.clamp(min=1).unsqueeze(1)
+        return torch.cat([mean, segment_max(feats, rows, n), count.unsqueeze(1)], dim=1)
+
     # The forward pass in stages, each cacheable on its own (flows/network_steps.py); forward()
     # is their composition. Levels are keyed by encoder level l = 4, 3, 2, 1 (pyramid L1..L4).
     def level_strides(self, x: SparseTensor) -> dict[int, int]:
@@ -269,21 +314,32 @@ class SPBlock(nn.Module):
             return None
         return self.pyramid(views.images.to(dtype))
 
+    @property
+    def levels(self) -> tuple[int, ...]:
+        """The keys of the stages' dicts: encoder levels 4, 3, 2, 1 (pyramid L1..L4), then
+        ``FINE_LEVEL`` (0) when the finest-level route is on."""
+        fine = (FINE_LEVEL,) if self.config.fine_route != "none" else ()
+        return (*(encoder_level(i) for i in PAPER_LEVELS), *fine)
+
     def project(self, x: SparseTensor, views: Views, fmaps: list[torch.Tensor], origin=None
                 ) -> dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         """Stage 2: per encoder level, ``volume``'s (rows into the level's coordinates, view
-        index, sampled features) of the (voxel, view) pairs in B_k."""
+        index, sampled features) of the (voxel, view) pairs in B_k; level 0 (the finest-level
+        route, when on): ``fine_volume``'s."""
         strides = self.level_strides(x)
         out = {}
         for i, img_stride in zip(PAPER_LEVELS, self.pyramid.strides):
             lvl = encoder_level(i)
             s = strides[lvl]
             out[lvl] = self.volume(x.manager.coords(s), s, fmaps[i - 1], views, img_stride, origin)
+        if FINE_LEVEL in self.levels:
+            out[FINE_LEVEL] = self.fine_volume(x.coords, views, origin)
         return out
 
     def fuse(self, x: SparseTensor, volumes: dict | None) -> dict[int, torch.Tensor]:
         """Stage 3 (DoT + max over views): per encoder level, features (N_l, dot_channels) of
-        every voxel of the level; zeros where no view sees it (or ``volumes`` is None)."""
+        every voxel of the level; zeros where no view sees it (or ``volumes`` is None); level 0
+        (the finest-level route, when on): ``fine_pool`` of its volume, (N, 2 C + 1)."""
         strides = self.level_strides(x)
         out = {}
         for i, dot, c_out in zip(PAPER_LEVELS, self.dot, self.config.dot_channels):
@@ -299,12 +355,19 @@ class SPBlock(nn.Module):
                     y = dot(SparseTensor(feats.to(x.feats.dtype), stacked, stride=s))
                     pooled = segment_max(y.feats, rows, n)
             out[lvl] = pooled
+        if FINE_LEVEL in self.levels:
+            n, c = x.coords.shape[0], 2 * self.config.pyramid.in_channels + 1
+            if volumes is None:
+                out[FINE_LEVEL] = x.feats.new_zeros((n, c))
+            else:
+                rows, _, feats = volumes[FINE_LEVEL]
+                out[FINE_LEVEL] = self.fine_pool(rows, feats.to(x.feats.dtype), n)
         return out
 
     def extras(self, x: SparseTensor, pooled: dict[int, torch.Tensor]) -> dict[int, SparseTensor]:
         """The fused features as ``SparseTensor``s on ``x``'s coordinate sets (MinkUNet's
         ``extra``)."""
-        strides = self.level_strides(x)
+        strides = {**self.level_strides(x), FINE_LEVEL: 1}
         return {lvl: SparseTensor(f, stride=strides[lvl], manager=x.manager)
                 for lvl, f in pooled.items()}
 
@@ -329,8 +392,25 @@ class SemanticReconNet(nn.Module):
         super().__init__()
         cfg = network_config(config) if isinstance(config, str) else config
         self.config = cfg
-        self.unet = MinkUNet(cfg.minkunet.with_extra(cfg.extra_channels))
+        self.unet = MinkUNet(cfg.minkunet.with_extra(cfg.extra_channels,
+                                                     head_channels=cfg.head_channels))
         self.sp_block = SPBlock(cfg.sp_block) if cfg.use_2d else None
+        if cfg.head_channels and cfg.sp_block.fine_init:
+            self._init_fine_head(cfg.sp_block.fine_init)
+
+    def _init_fine_head(self, scale: float) -> None:
+        """The classifier's weights on the finest-level route: ``scale`` from the mean channel
+        of each NYU40 id to its ScanNet-20 train id, 0 elsewhere (``SPBlockConfig.fine_init``)."""
+        cfg = self.config
+        if cfg.semantic_encoding != "onehot":
+            raise ValueError("fine_init needs the onehot semantic encoding")
+        base = cfg.minkunet.planes[7]
+        with torch.no_grad():
+            kernel = self.unet.final.kernel  # (1, C_in, num_classes)
+            kernel[:, base:] = 0
+            for train_id, nyu40 in enumerate(SCANNET20_IDS[:cfg.minkunet.num_classes]):
+                if nyu40 < cfg.num_semantic_classes:
+                    kernel[0, base + nyu40, train_id] = scale
 
     def forward(self, x: SparseTensor, views: Views | None = None, origin=None) -> SparseTensor:
         """``origin``: of ``x``'s voxel coordinates (None: ``config.sp_block.origin``)."""
@@ -340,8 +420,14 @@ class SemanticReconNet(nn.Module):
         return self.decode(x, extra)
 
     def decode(self, x: SparseTensor, extra: dict[int, SparseTensor] | None) -> SparseTensor:
-        """Stage 4: MinkUNet on ``x`` with the SP-Block's fused features (None: 3D alone)."""
-        return self.unet(x, extra)
+        """Stage 4: MinkUNet on ``x`` with the SP-Block's fused features (None: 3D alone); with
+        ``fine_route="head"`` level 0 goes before the classifier, with ``"skip"`` to encoder
+        level 0."""
+        head = None
+        if extra is not None and self.config.fine_route == "head":
+            extra = dict(extra)
+            head = extra.pop(FINE_LEVEL)
+        return self.unet(x, extra, head)
 
 
 __all__ = ["SPBlock", "SemanticReconNet", "Views", "project_to_view", "sample_features",

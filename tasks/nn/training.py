@@ -17,6 +17,7 @@ checkpoint and ``metrics.csv`` in ``out_dir``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ from tasks.nn.sparse import SparseTensor
 VERSION = "1"
 STATE_FILE = "last.pt"
 METRICS_FILE = "metrics.csv"
+LR_SCHEDULES = ("constant", "poly", "cosine")
 METRIC_COLUMNS = ("epoch", "iterations", "train_loss", "train_miou", "train_macc", "val_miou",
                   "val_macc", "seconds")
 
@@ -88,7 +90,11 @@ class SceneSample:
 class TrainParams:
     """``checkpoint_every``: iterations between mid-epoch checkpoints (0: epoch ends only).
     ``batch_scenes``: scenes per iteration (the paper's batch is 12 scenes on 4 GPUs).
-    ``augment``: training-time augmentation (``Augment``; off by default)."""
+    ``augment``: training-time augmentation (``Augment``; off by default).
+    ``lr_schedule``: ``"constant"`` (the paper's fixed lr), ``"poly"`` (``lr (1 - i / T)**0.9``)
+    or ``"cosine"`` (``lr (1 + cos(pi i / T)) / 2``), i the iteration, T = epochs x iterations
+    per epoch; set before every step from (epoch, step) alone, so a resumed run stays
+    bit-identical (and, the schedule depending on it, must keep the epoch count)."""
 
     epochs: int = 10
     lr: float = 0.01
@@ -100,16 +106,33 @@ class TrainParams:
     checkpoint_every: int = 0
     progress: bool = True
     augment: Augment = field(default_factory=lambda: Augment())
+    lr_schedule: str = "constant"
+
+    def __post_init__(self) -> None:
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
 
     def identity(self) -> dict:
-        """What a resumed run must share with the one that wrote the checkpoint (epochs may
-        grow: a finished run resumed with more epochs continues)."""
+        """What a resumed run must share with the one that wrote the checkpoint (with a constant
+        lr epochs may grow: a finished run resumed with more epochs continues)."""
         d = dataclasses.asdict(self)
-        for free in ("epochs", "checkpoint_every", "progress"):
+        for free in ("checkpoint_every", "progress"):
             d.pop(free)
         if self.augment == Augment():  # no augmentation: the identity of the runs before it
             d.pop("augment")
+        if self.lr_schedule == "constant":  # the identity of the runs before schedules
+            d.pop("lr_schedule")
+            d.pop("epochs")
         return d
+
+    def lr_at(self, iteration: int, total: int) -> float:
+        """The learning rate of 0-based ``iteration`` out of ``total``."""
+        f = min(iteration / max(total, 1), 1.0)
+        if self.lr_schedule == "poly":
+            return self.lr * (1.0 - f) ** 0.9
+        if self.lr_schedule == "cosine":
+            return self.lr * 0.5 * (1.0 + math.cos(math.pi * f))
+        return self.lr
 
 
 @dataclass
@@ -439,6 +462,10 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
                     batch, views = map(list, zip(*[augment_sample(s, v, params.augment, config, gen)
                                                    for s, v in zip(batch, views)]))
                 x, targets, v = collate(batch, views)
+                lr = params.lr_at(progress.epoch * len(progress.order) + progress.step,
+                                  params.epochs * len(progress.order))
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
                 logits = model(x, v).feats
                 loss = F.cross_entropy(logits, targets, ignore_index=IGNORE_INDEX)
                 optimizer.zero_grad(set_to_none=True)
@@ -480,6 +507,6 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
     return TrainResult(model, table, state_path, resumed_from, time.perf_counter() - t_call)
 
 
-__all__ = ["Augment", "Keyframes", "METRIC_COLUMNS", "SceneSample", "TrainParams", "TrainResult",
+__all__ = ["Augment", "Keyframes", "LR_SCHEDULES", "METRIC_COLUMNS", "SceneSample", "TrainParams", "TrainResult",
            "atomic_save", "augment_sample", "collate", "evaluate", "predict", "scene_views",
            "train", "training_views", "voxel_confusion"]

@@ -150,3 +150,28 @@ def test_the_default_run_uses_the_shipped_checkpoint_and_scores_its_labels(scene
     assert 0 <= m["miou"] <= 1 and 0 <= m["macc"] <= 1
     labels = read_labels_txt(str(scene["root"] / "shipped" / "labels.txt"))
     assert len(labels) == m["mesh_vertices"] and (labels > 0).any()
+
+
+def test_a_fine_route_checkpoint_stores_level_0_and_its_stages_give_forward(scene):
+    """A checkpoint with the finest-level route (SPBlockConfig.fine_route) runs the same steps;
+    projection and dot hold its level 0 and decode's logits are the model's forward()."""
+    from dataclasses import replace
+
+    from flows.network_steps import _views, _voxels
+    from tasks.nn.checkpoints import load_model
+
+    tiny = network_config("tiny")
+    cfg = replace(tiny, name="tiny-fine", sp_block=replace(tiny.sp_block, fine_route="head", fine_init=4.0))
+    torch.manual_seed(0)
+    ckpt = str(save_checkpoint(scene["root"] / "tiny_fine.pt", SemanticReconNet(cfg), cfg))
+    run = reconstruct(scene["cfg"](checkpoint=ckpt), str(scene["root"] / "fine"))
+    assert computed(run.metrics) == set(NETWORK_2D)  # a new network config: new inputs too
+    store = ArtifactStore(scene["cfg"]().paths.store)
+    art = {k: store.open(run.outcomes[k].ref) for k in ("net_inputs", "projection", "dot", "decode")}
+    n = art["net_inputs"]["coords"].shape[0]
+    assert art["projection"]["feats_l0"].shape[1] == 42 and art["dot"]["pooled_l0"].shape == (n, 85)
+    model, _ = load_model(ckpt)
+    x, origin = _voxels(art["net_inputs"], "cpu")
+    with torch.no_grad():
+        whole = model(x, _views(art["net_inputs"], model.config, "cpu"), origin).feats.numpy()
+    np.testing.assert_allclose(art["decode"]["logits"][:], whole, atol=1e-5)

@@ -16,7 +16,7 @@ def tiny(name="tiny", seed=0) -> SemanticReconNet:
     return SemanticReconNet(network_config(name))
 
 
-@pytest.mark.parametrize("name", ["tiny", "tiny-3d", "paper"])
+@pytest.mark.parametrize("name", ["tiny", "tiny-3d", "paper", "small-fine"])
 def test_config_round_trips_through_plain_dicts(name):
     cfg = network_config(name)
     assert config_from_dict(config_to_dict(cfg)) == cfg

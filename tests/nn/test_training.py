@@ -201,3 +201,32 @@ def test_the_train_config_documents_and_enables_each_augmentation():
                    "train.augment.color_drop=0", "train.augment.random_view_count=false"],
                   config_name="train")
     assert augment_params(off.train.augment) == Augment() == augment_params(None)
+
+
+def test_lr_schedules_and_their_run_identity():
+    const = TrainParams(epochs=4)
+    assert "lr_schedule" not in const.identity() and "epochs" not in const.identity()  # as before
+    assert [const.lr_at(i, 8) for i in (0, 7)] == [0.01, 0.01]
+    poly, cos = TrainParams(epochs=4, lr_schedule="poly"), TrainParams(epochs=4, lr_schedule="cosine")
+    assert poly.identity()["epochs"] == 4 and poly.identity()["lr_schedule"] == "poly"
+    assert poly.lr_at(0, 8) == 0.01 and np.isclose(poly.lr_at(4, 8), 0.01 * 0.5 ** 0.9)
+    assert np.isclose(cos.lr_at(4, 8), 0.005) and cos.lr_at(8, 8) < 1e-12
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainParams(lr_schedule="step")
+
+
+def test_a_poly_schedule_run_with_the_fine_route_resumes_bit_for_bit(scenes, tmp_path):
+    from dataclasses import replace
+
+    net = replace(TINY, sp_block=replace(TINY.sp_block, fine_route="head", fine_init=4.0))
+    params = TrainParams(epochs=2, num_views=2, checkpoint_every=1, seed=7, progress=False,
+                         lr_schedule="poly")
+    whole = train(net, scenes[:2], [], params, str(tmp_path / "whole"), resume=False)
+    with pytest.raises(Kill):  # mid-schedule: lr(2 of 4) differs from lr(0) and lr(3)
+        train(net, scenes[:2], [], params, str(tmp_path / "cut"), on_iteration=kill_after(1, 1))
+    resumed = train(net, scenes[:2], [], params, str(tmp_path / "cut"), resume=True)
+    assert resumed.resumed_from == (1, 1)
+    for k, v in whole.model.state_dict().items():
+        assert torch.equal(v, resumed.model.state_dict()[k]), k
+    with pytest.raises(ValueError, match="different training run"):  # tied to its epoch count
+        train(net, scenes[:2], [], replace(params, epochs=3), str(tmp_path / "whole"))
