@@ -20,6 +20,9 @@ Passes, on the same frames:
    threads run, but ``compute_unique_block_coordinates`` holds the GIL for its whole call (a probe
    thread never ran during 23 of 39 calls, against 1-3 of 39 for a ``nogil`` numba loop of the
    same length), as do the Python parts of the tracker and of Zarr's reads.
+   ``--process``: the fusion in a child process that decodes the frames again (only poses cross);
+   ``--shm``: the fusion in a child process fed the frames this process decoded through
+   ``--queue`` shared-memory slots (``multiprocessing.shared_memory``; decoded once, no common GIL).
 2. TSDF alone on the tracked poses, three volumes fed frame by frame in turn (so the machine's
    load hits them alike): semrecon's ``TSDFVolume.integrate`` (conversions included) and bare
    Open3D ``compute_unique_block_coordinates`` + ``integrate`` on a ``VoxelBlockGrid`` of the same
@@ -36,6 +39,7 @@ Run from the repository root:
     .venv/bin/python benchmarks/mapping.py --frames 200
     .venv/bin/python benchmarks/mapping.py --frames 1000 --no-compare --fast   # the mapping passes only
     .venv/bin/python benchmarks/mapping.py --frames 1000 --no-compare --process   # + fusion in a child process
+    .venv/bin/python benchmarks/mapping.py --frames 1000 --no-compare --shm       # + child fed through shared memory
 """
 
 from __future__ import annotations
@@ -259,6 +263,99 @@ def mapping_process_pass(g, cam, tsdf: TSDFParams, queue_size: int, prefetch_siz
                 read=read_stats)
 
 
+def _fusion_shm_process(names: list, shape: tuple, camera: tuple, tsdf: dict, work_q, free_q, out_q) -> None:
+    """The fusion in a process of its own fed through shared memory: ``names`` are the slots
+    (``multiprocessing.shared_memory``, colour uint8 HxWx3 then depth float32 HxW each) the parent
+    writes the decoded frames into; ``work_q`` brings (slot, pose) (None ends), ``free_q`` gives the
+    slot back once fused. The frames are decoded once, in the parent."""
+    from multiprocessing import shared_memory
+
+    h, w = shape
+    shms = [shared_memory.SharedMemory(name=nm) for nm in names]
+    views = [(np.ndarray((h, w, 3), np.uint8, buffer=m.buf), np.ndarray((h, w), np.float32, buffer=m.buf, offset=h * w * 3))
+             for m in shms]
+    volume = TSDFVolume(PinholeCamera(*camera), TSDFParams(**tsdf))
+    out_q.put("ready")
+    wait = 0.0
+    with PeakRSS() as rss:
+        c0, p0 = time.thread_time(), time.process_time()
+        while True:
+            t0 = time.perf_counter()
+            item = work_q.get()
+            wait += time.perf_counter() - t0
+            if item is None:
+                break
+            slot, pose = item
+            volume.integrate(pose, *views[slot])
+            free_q.put(slot)
+        cpu, pcpu = time.thread_time() - c0, time.process_time() - p0
+        mesh = volume.extract_mesh()
+    del views
+    for m in shms:
+        m.close()
+    out_q.put(dict(cpu_s=cpu, process_cpu_s=pcpu, wait_s=wait, integrate_s=volume.integrate_seconds,
+                   num=volume.num_integrated, vertices=len(mesh.vertices), rss=rss.peak))
+
+
+def mapping_shm_pass(g, cam, tsdf: TSDFParams, queue_size: int, prefetch_size: int):
+    """As ``mapping_pass`` with the fusion in a child process (``_fusion_shm_process``) that gets the
+    frames this process decoded through ``queue_size`` shared-memory slots (decoded once; a copy of
+    ~1.2 MB per frame into the slot), so fusion and tracking hold no GIL in common."""
+    import dataclasses
+    import multiprocessing as mp
+    from multiprocessing import shared_memory
+
+    from tasks.frames import prefetch
+    from tasks.icp_tracker import ICPTracker
+
+    h, w = cam.height, cam.width
+    slots = [shared_memory.SharedMemory(create=True, size=h * w * 7) for _ in range(queue_size)]
+    try:
+        views = [(np.ndarray((h, w, 3), np.uint8, buffer=m.buf), np.ndarray((h, w), np.float32, buffer=m.buf, offset=h * w * 3))
+                 for m in slots]
+        ctx = mp.get_context("spawn")
+        work_q, free_q, out_q = ctx.Queue(), ctx.Queue(), ctx.Queue()
+        for k in range(queue_size):
+            free_q.put(k)
+        camera = (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+        child = ctx.Process(target=_fusion_shm_process, args=([m.name for m in slots], (h, w), camera,
+                                                               dataclasses.asdict(tsdf), work_q, free_q, out_q))
+        child.start()
+        assert out_q.get(timeout=120) == "ready"
+        n = g["depth"].shape[0]
+        poses = np.full((n, 4, 4), np.nan)
+        tracker = ICPTracker(cam)
+        c, d = read(g, 0)
+        ICPTracker(cam).track(c, d)  # numba loads its cache here, not in the timed run
+        read_stats: dict = {}
+        t_track = t_slot = 0.0
+        with PeakRSS() as rss:
+            load0 = os.getloadavg()[0]
+            t0, p0, c0 = time.perf_counter(), time.process_time(), time.thread_time()
+            for i, (c, d) in enumerate(prefetch((read(g, i) for i in range(n)), prefetch_size, read_stats)):
+                t1 = time.perf_counter()
+                poses[i] = tracker.track(c, d)[0]
+                t2 = time.perf_counter()
+                k = free_q.get()  # blocks while the fusion is queue_size frames behind
+                views[k][0][...] = c
+                views[k][1][...] = d
+                work_q.put((k, poses[i]))
+                t_track, t_slot = t_track + t2 - t1, t_slot + time.perf_counter() - t2
+            work_q.put(None)
+            track_cpu, parent_cpu = time.thread_time() - c0, time.process_time() - p0
+            res = out_q.get()
+            wall = time.perf_counter() - t0
+        child.join()
+        del views
+    finally:
+        for m in slots:
+            m.close()
+            m.unlink()
+    return dict(wall_s=wall, parent_cpu_s=parent_cpu, track_cpu_s=track_cpu, track_s=t_track, slot_s=t_slot, child=res,
+                rss=rss.peak, poses=poses, read=read_stats, load=(load0, os.getloadavg()[0]),
+                keyframes=tracker.num_keyframes)
+
+
 def tsdf_comparison_pass(g, cam, poses, tsdf: TSDFParams):
     """semrecon's ``TSDFVolume.integrate`` and bare Open3D integration (float inputs; uint16/uint8
     inputs) into three volumes, interleaved frame by frame, so that the load of the shared machine
@@ -310,6 +407,9 @@ def main() -> None:
                     "the tracker thread reads)")
     ap.add_argument("--fast", action="store_true", help="also run the passes with the faster tracker settings")
     ap.add_argument("--process", action="store_true", help="also run the pass with the fusion in a child process")
+    ap.add_argument("--shm", action="store_true", help="also run the pass with the fusion in a child process fed "
+                    "the decoded frames through shared memory")
+    ap.add_argument("--only-shm", action="store_true", help="only the shared-memory pass (implies --no-compare)")
     ap.add_argument("--no-compare", action="store_true", help="skip the TSDF-alone comparison with bare Open3D")
     args = ap.parse_args()
     from tasks.trajectory_metrics import absolute_trajectory_error
@@ -322,13 +422,17 @@ def main() -> None:
           f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, load average {os.getloadavg()[0]:.2f}")
     print(f"{n} frames {cam.width}x{cam.height} from {g.store}, {args.voxel * 100:.0f} cm voxels, queue {args.queue}")
     print(f"RSS before the passes: {PeakRSS.now() / 2**30:.2f} GB")
-    variants = {"default": None}
+    variants = {} if args.only_shm else {"default": None}
+    args.shm, args.no_compare = args.shm or args.only_shm, args.no_compare or args.only_shm
     if args.fast:
         from tasks.icp_tracker import ICPParams
         from dataclasses import replace
 
-        variants["finest stride 2"] = replace(ICPParams(), source_stride=(1, 1, 2))
-        variants["finest 160x120"] = replace(ICPParams(), finest_downsample=-1, finest_width=160)
+        v4 = ICPParams(pyramid_levels=3, refine_keyframes=False, iterations=(10, 6, 4), max_dist_m=(0.10, 0.05, 0.025),
+                       source_stride=(1, 1, 1))  # the v4 default: every frame down to 320x240
+        variants["v4 (every frame at 320x240)"] = v4
+        variants["v4 finest stride 2"] = replace(v4, source_stride=(1, 1, 2))
+        variants["finest 160x120"] = replace(v4, finest_downsample=-1, finest_width=160)
     for label, params in variants.items():
         m = mapping_pass(g, cam, tsdf, args.queue, args.prefetch, params)
         ate = absolute_trajectory_error(m["poses"], g["gt_poses"][:]).rmse
@@ -366,6 +470,22 @@ def main() -> None:
               f"the fusion {1e3 * ch['wait_s'] / n:.2f} ms/frame for poses")
         print(f"  ATE {1e3 * ate:.2f} mm; mesh {ch['vertices']} vertices; peak RSS {m['rss'] / 2**30:.2f} GB + child "
               f"{ch['rss'] / 2**30:.2f} GB")
+    if args.shm:
+        m = mapping_shm_pass(g, cam, tsdf, args.queue, args.prefetch)
+        ate = absolute_trajectory_error(m["poses"], g["gt_poses"][:]).rmse
+        ch = m["child"]
+        cpu = m["parent_cpu_s"] + ch["process_cpu_s"]
+        print(f"\nmapping with the fusion in a child process fed through shared memory (reader + tracker here, frames "
+              f"decoded once): {m['wall_s']:.1f} s wall = {n / m['wall_s']:.1f} fps end to end (extraction in the child "
+              f"included); load average {m['load'][0]:.2f} -> {m['load'][1]:.2f}")
+        print(f"  CPU: this process {1e3 * m['parent_cpu_s'] / n:.1f} ms/frame (tracker thread {1e3 * m['track_cpu_s'] / n:.1f}, "
+              f"{1e3 * m['track_s'] / n:.2f} wall in track()), child {1e3 * ch['process_cpu_s'] / n:.1f} ms/frame (fusion "
+              f"{1e3 * ch['integrate_s'] / max(ch['num'], 1):.2f} ms/frame wall in integrate); {cpu / m['wall_s']:.2f} "
+              f"cores busy; {1e3 * cpu / n:.1f} ms/frame CPU in all; the tracker waited "
+              f"{1e3 * m['read']['wait_s'] / n:.2f} ms/frame for frames and {1e3 * m['slot_s'] / n:.2f} for a free slot "
+              f"(+ copy), the fusion {1e3 * ch['wait_s'] / n:.2f} ms/frame for frames")
+        print(f"  ATE {1e3 * ate:.2f} mm, {m['keyframes']} keyframes; mesh {ch['vertices']} vertices; peak RSS "
+              f"{m['rss'] / 2**30:.2f} GB + child {ch['rss'] / 2**30:.2f} GB")
     if args.no_compare:
         print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
         return

@@ -145,6 +145,16 @@ def load_synthetic(num_frames: int, seed: int, room: str = "default") -> Data:
             colors = [np.ascontiguousarray(c, dtype=np.uint8) for c in g["color"][:]]
             depths = [np.ascontiguousarray(d, dtype=np.float32) for d in g["depth"][:]]
             return Data(label, cam, colors, depths, np.asarray(g["poses"][:], dtype=np.float64), "ground truth")
+    # benchmarks/mapping.py renders the same default room (SyntheticConfig(seed, num_frames)): reuse it
+    shared = ROOT / "artifacts" / "bench" / f"mapping_seed{seed}_{num_frames}.zarr"
+    if room == "default" and shared.exists():
+        g = zarr.open_group(str(shared), mode="r")
+        if g.attrs.get("complete"):
+            w, h, fx, fy, cx, cy = g.attrs["camera"]
+            cam = PinholeCamera(int(w), int(h), fx, fy, cx, cy)
+            colors = [np.ascontiguousarray(c, dtype=np.uint8) for c in g["color"][:]]
+            depths = [np.ascontiguousarray(d, dtype=np.float32) for d in g["depth"][:]]
+            return Data(label, cam, colors, depths, np.asarray(g["gt_poses"][:], dtype=np.float64), "ground truth")
     seq = open_synthetic_sequence(SyntheticConfig(seed=seed, num_frames=num_frames, **ROOMS[room]))
     cam = getattr(seq, "depth_camera", None) or getattr(seq, "camera")
     colors, depths, poses = [], [], []
@@ -343,9 +353,9 @@ def profile_icp(data: Data, params: ICPParams) -> list[str]:
         phase["prepare"] += time.perf_counter() - t0
         return out
 
-    def treg(*a):
+    def treg(*a, **kw):
         t0 = time.perf_counter()
-        out = reg(*a)
+        out = reg(*a, **kw)
         phase["register"] += time.perf_counter() - t0
         return out
 
@@ -409,15 +419,25 @@ def print_table(data: Data, rows: list[Row], ours: list[str]) -> None:
               f"ms/frame of CPU ({fastest.ms:.2f} wall): {fastest.cpu_ms / o.cpu_ms:.1f}x CPU, {fastest.ms / o.ms:.1f}x wall")
 
 
+# Ordinary frames tracked 40x30 -> 160x120, keyframes refined at 320x240 (ICPParams.refine_keyframes).
+REFINE = ICPParams(pyramid_levels=4, finest_downsample=1, refine_keyframes=True, iterations=(10, 10, 6, 4),
+                   max_dist_m=(0.10, 0.05, 0.025, 0.025), source_stride=(1, 1, 1, 1))  # the default since v5
+# The v4 default: every frame registered 80x60 -> 320x240.
+V4 = ICPParams(pyramid_levels=3, refine_keyframes=False, iterations=(10, 6, 4), max_dist_m=(0.10, 0.05, 0.025),
+               source_stride=(1, 1, 1))
+
+
 def bench(data: Data, args) -> None:
     variants = {
         "semrecon ICP (default, 1 thread)": ICPParams(),
         "semrecon ICP + loop closure": ICPParams(loop_closure=True),
         "semrecon ICP, relocalisation off": ICPParams(relocalisation=False),
         "semrecon ICP, 2 threads": replace(ICPParams(), num_threads=2),
-        "semrecon ICP, finest source stride 2": replace(ICPParams(), source_stride=(1, 1, 2)),
-        "semrecon ICP, finest 160x120 (finest_width 160)": replace(ICPParams(), finest_downsample=-1, finest_width=160),
-        "semrecon ICP, previous default (convergence 5e-5)": replace(ICPParams(), convergence_eps=5e-5),
+        "semrecon ICP, every frame at 320x240 (refine_keyframes off, v4 default)": V4,
+        "semrecon ICP, v4 + finest source stride 2": replace(V4, source_stride=(1, 1, 2)),
+        "semrecon ICP, finest 160x120 (finest_width 160)": replace(V4, finest_downsample=-1, finest_width=160),
+        "semrecon ICP, refine_keyframes with 6 steps at 80x60": replace(ICPParams(), iterations=(10, 6, 4, 4)),
+        "semrecon ICP, previous default (v4, convergence 5e-5)": replace(V4, convergence_eps=5e-5),
         "semrecon ICP + photometric 3e-3": replace(ICPParams(), photometric_weight=3e-3),
         "semrecon ICP + Manhattan prior 0.01": replace(ICPParams(), manhattan_weight=0.01),
         "semrecon ICP + planes 0.01": replace(ICPParams(), plane_weight=0.01),

@@ -29,7 +29,7 @@ class PyramidLevel:
     fy: float
     cx: float
     cy: float
-    V: np.ndarray
+    V: Optional[np.ndarray]  # None until made only on a lazy finest level (build_pyramid's lazy_finest)
     N: Optional[np.ndarray]  # None until made (finest level, see FramePyramid)
     I: Optional[np.ndarray] = None
     Gx: Optional[np.ndarray] = None
@@ -52,6 +52,8 @@ class FramePyramid:
     def with_finest_normals(self) -> "FramePyramid":
         lvl = self.levels[0]
         if lvl.N is None:
+            if lvl.V is None:  # a lazy finest level (build_pyramid's lazy_finest)
+                lvl.V = np.empty(self.depth0.shape + (3,), np.float32)
             lvl.N = np.empty_like(lvl.V)
             vertex_normal_maps(self.depth0, float(lvl.fx), float(lvl.fy), float(lvl.cx), float(lvl.cy),
                                self.edge_rel_diff, True, lvl.V, lvl.N)
@@ -68,11 +70,14 @@ def build_pyramid(
     depth_max_m: float,
     edge_rel_diff: float,
     with_intensity: bool,
+    lazy_finest: bool = False,
 ) -> FramePyramid:
     """The pyramid of one frame: ``finest_downsample`` 2x2 halvings from the input to the finest
     level, then ``num_levels`` levels in all. Depth outside [depth_min_m, depth_max_m] is ignored;
     non-finite depth counts as invalid. ``with_intensity`` needs ``color`` (uint8 RGB). With more
-    than one level, the finest level's normals are left to ``with_finest_normals``."""
+    than one level, the finest level's normals are left to ``with_finest_normals``; with
+    ``lazy_finest`` (and more than one level, no intensity) its vertex map too (``V`` None: the
+    keyframe-refinement mode of the tracker registers most frames without the finest level)."""
     camera.check_image(depth, "icp tracker depth")
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     if not np.isfinite(depth.sum(dtype=np.float64)):
@@ -109,6 +114,9 @@ def build_pyramid(
     levels = []
     for i, (d, g, (fx, fy, cx, cy)) in enumerate(zip(depths, grays, cams)):
         h, w = d.shape
+        if i == 0 and lazy_finest and num_levels > 1 and g is None:
+            levels.append(PyramidLevel(fx, fy, cx, cy, None, None))
+            continue
         V = np.empty((h, w, 3), np.float32)
         normals = i > 0 or num_levels == 1
         N = np.empty((h, w, 3), np.float32) if normals else _NO_NORMALS

@@ -7,9 +7,11 @@ axes, pixel centres at integer coordinates, z-depth in metres with 0 = invalid).
 Per frame:
 
 1. Pyramid (``tasks.icp_frames``): edge-preserving 2x2 depth averaging, 640x480 -> 320x240 ->
-   160x120 -> 80x60 by default (``finest_downsample`` -1 with ``finest_width`` 160: 160x120 ->
-   40x30, a third of the time); vertex and normal maps per level (normals from central
-   differences). The finest normals are made only for frames that become keyframes.
+   160x120 -> 80x60 -> 40x30 by default; vertex and normal maps per level (normals from central
+   differences). With ``refine_keyframes`` (the default) an ordinary frame is registered 40x30 ->
+   160x120 only and the 320x240 vertex and normal maps are made only for frames that become
+   keyframes, which are then refined at 320x240 (the keyframe chain is where drift accumulates);
+   ``refine_keyframes`` False registers every frame down to the finest level.
 2. Gauss-Newton on SE(3), coarse to fine, registering the frame (source) to the current keyframe
    (reference): projective data association, point-to-plane residuals, Huber x (1/z)^2 weights,
    normal-agreement gate, a 6x6 normal equation summed per image row by a numba kernel; a level
@@ -69,27 +71,38 @@ from tasks.relocalisation import Features, RelocalisationParams
 from tasks import relocalisation as reloc
 from tasks.tracking import TrackingResult, rotation_deg
 
-VERSION = "4"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
+VERSION = "5"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
 # 3: old keyframes keep coarse pyramid levels only (relocalisation's ICP check runs on them);
 #    free-space and measured-velocity deviation checks (frames that slid along a symmetric surface)
 # 4: convergence_eps 2e-4, depth-only levels in one compiled call (icp_kernels.icp_gauss_newton),
 #    finest_downsample -1 / finest_width (an optional 160x120 finest level for 640x480 input)
+# 5: refine_keyframes on: 4 levels (10, 10, 6, 4); ordinary frames stop at 160x120, keyframes are
+#    refined at 320x240 (the finest level's vertex map is made lazily, for keyframes only)
 
 
 @dataclass(frozen=True)
 class ICPParams:
     """Settings of ``track_icp``; sequences are per pyramid level, coarse to fine."""
 
-    pyramid_levels: int = 3  # ICP levels (finest first built, each half the size of the one above)
-    # 2x2 halvings from the input to the finest level (1: 640x480 is tracked at 320x240); -1: as many
-    # as bring the width to finest_width or below. A 160x120 finest level (-1 with 160) takes a third
-    # of the time and was as accurate on the 300-frame benchmark rooms (0.27-0.44 vs 0.27-0.73 mm
-    # ATE) but drifted twice as much over 1000 frames (1.99 vs 0.92 mm): not the default (DESIGN.md).
-    finest_downsample: int = 1
-    finest_width: int = 160
-    iterations: tuple[int, ...] = (10, 6, 4)  # Gauss-Newton steps per level, coarse to fine (upper bound)
-    max_dist_m: tuple[float, ...] = (0.10, 0.05, 0.025)  # point-to-plane gate per level, metres
-    source_stride: tuple[int, ...] = (1, 1, 1)  # use every n-th source row and column per level
+    pyramid_levels: int = 4  # ICP levels (finest first built, each half the size of the one above)
+    # 2x2 halvings from the input to the finest level (1: 640x480 -> 320x240); -1 (the default): as
+    # many as bring the width to finest_width or below (640x480 -> 320x240, 320x240 stays).
+    finest_downsample: int = -1
+    finest_width: int = 320
+    # Keyframe refinement (default since v5): ordinary frames are registered down to the level
+    # above the finest only (40x30 -> 160x120 for 640x480 input); a frame that becomes a keyframe is
+    # then refined at the finest level (320x240; the last of iterations / max_dist_m /
+    # source_stride) against the frame it was registered to, so the keyframe chain, where drift
+    # accumulates, has the finest level's accuracy. benchmarks/tracking.py: 300-frame rooms 3.9-4.7
+    # vs 6.5-8.2 ms of CPU per frame at the same ATE (0.28 / 0.31 / 0.74 vs 0.30 / 0.32 / 0.73 mm);
+    # 1000 frames 0.93 / 0.72 mm (default / fast room) vs 0.92 / 0.76 for 320x240 on every frame,
+    # and 1.99 / 1.24 for a plain 160x120 finest level (finest_downsample -1, pyramid_levels 3).
+    # The 80x60 level needs its 10 steps here: with 6 the coarse pose ends in a basin the 320x240
+    # refinement does not leave (1000 frames: 2.04 mm). False: every frame down to the finest level.
+    refine_keyframes: bool = True
+    iterations: tuple[int, ...] = (10, 10, 6, 4)  # Gauss-Newton steps per level, coarse to fine (upper bound)
+    max_dist_m: tuple[float, ...] = (0.10, 0.05, 0.025, 0.025)  # point-to-plane gate per level, metres
+    source_stride: tuple[int, ...] = (1, 1, 1, 1)  # use every n-th source row and column per level
     min_normal_cos: float = 0.8  # pairs whose normals differ by more than acos(0.8) = 37 deg are rejected
     huber_m: float = 0.01  # Huber threshold of the point-to-plane residual, metres
     depth_weight_power: float = 2.0  # weight (1/z)^p: depth noise grows with distance
@@ -139,6 +152,8 @@ class ICPParams:
         n = self.pyramid_levels
         if n < 1 or self.finest_downsample < -1 or self.finest_width < 1:
             raise ValueError("pyramid_levels must be >= 1, finest_downsample >= -1 (-1: auto) and finest_width >= 1")
+        if self.refine_keyframes and n < 2:
+            raise ValueError("refine_keyframes needs pyramid_levels >= 2 (the finest level is the refinement's)")
         for name in ("iterations", "max_dist_m", "source_stride"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"ICPParams.{name} needs one value per pyramid level ({n}), got {getattr(self, name)}")
@@ -256,6 +271,9 @@ class ICPTracker:
             self.finest_downsample, w = 0, camera.width
             while w > params.finest_width and w // 2 >= 8:
                 w, self.finest_downsample = w // 2, self.finest_downsample + 1
+        self._stop = 1 if params.refine_keyframes else 0  # finest level of ordinary frames
+        self.num_refined = 0  # keyframes refined at the finest level (refine_keyframes)
+        self.refine_failed = 0  # ... whose refinement failed the checks (the coarse pose kept)
         self._compiled_levels = True  # depth-only levels in one numba call (False: the Python loop, for comparisons)
 
     def prepare(self, color: Optional[np.ndarray], depth: np.ndarray) -> FramePyramid:
@@ -263,7 +281,7 @@ class ICPTracker:
         p = self.params
         return build_pyramid(
             color, depth, self.camera, p.pyramid_levels, self.finest_downsample, p.depth_min_m, p.depth_max_m,
-            p.edge_rel_diff, p.photometric_weight > 0,
+            p.edge_rel_diff, p.photometric_weight > 0, p.refine_keyframes,
         )
 
     # ------------------------------------------------------------------ registration
@@ -274,19 +292,24 @@ class ICPTracker:
         return buf
 
     def register(
-        self, src: FramePyramid, ref: FramePyramid, T_init: np.ndarray, R_wr: Optional[np.ndarray] = None
+        self, src: FramePyramid, ref: FramePyramid, T_init: np.ndarray, R_wr: Optional[np.ndarray] = None,
+        stop: int = 0, start: Optional[int] = None,
     ) -> _Registration:
-        """Source -> reference transform by coarse-to-fine Gauss-Newton from ``T_init``; with the
-        reference's rotation ``R_wr`` and a Manhattan frame known, the finest level adds the
-        Manhattan rotation prior. A compact reference (``compact_pyramid``) stops at level 1:
-        the statistics are then those of level 1."""
+        """Source -> reference transform by coarse-to-fine Gauss-Newton from ``T_init``, levels
+        ``start`` (default: the coarsest) down to ``stop``; with the reference's rotation ``R_wr``
+        and a Manhattan frame known, the finest level adds the Manhattan rotation prior. A compact
+        reference (``compact_pyramid``) stops at level 1: the statistics are then those of the
+        last level run."""
         p = self.params
         clusters = None
         T = T_init.copy()
         n = p.pyramid_levels
-        finest = 1 if ref.levels[0] is None else 0
+        finest = max(1 if ref.levels[0] is None else 0, min(stop, n - 1))
+        start = n - 1 if start is None else max(min(start, n - 1), finest)
         if finest == 0:
             ref.with_finest_normals()
+            if src.levels[0].V is None:  # a lazy finest level (refine_keyframes)
+                src.with_finest_normals()
         stats = None
         Hm = None
         src_planes = ref_planes = None
@@ -295,7 +318,7 @@ class ICPTracker:
                 if pyr.planes is None:
                     pyr.planes = extract_planes(pyr.levels[-1].V, pyr.levels[-1].N, p.plane_angle_deg)
             src_planes, ref_planes = src.planes, ref.planes
-        for li in range(n - 1, finest - 1, -1):  # coarse (index n-1) to fine (0, or 1 on a compact reference)
+        for li in range(start, finest - 1, -1):  # coarse (index n-1) to fine (0, or 1 on a compact reference)
             k = n - 1 - li  # index into the coarse-to-fine parameter tuples
             s, r = src.levels[li], ref.levels[li]
             # The source's finest normals (only for the normal-agreement gate) come from the next
@@ -310,7 +333,7 @@ class ICPTracker:
             rows = self._rows_buffer(("g", li, stride), (s.V.shape[0] + stride - 1) // stride)
             rows_p = self._rows_buffer(("p", li, stride), rows.shape[0]) if p.photometric_weight > 0 else None
             manhattan_on = R_wr is not None and self.manhattan is not None and p.manhattan_weight > 0
-            if self._compiled_levels and rows_p is None and not (li == 0 and (manhattan_on or (src_planes and ref_planes))):
+            if self._compiled_levels and rows_p is None and not (li == finest and (manhattan_on or (src_planes and ref_planes))):
                 # Depth-only level: the whole Gauss-Newton loop in one compiled call.
                 T, Hm, g, stats, _, status = K.icp_gauss_newton(
                     s.V, sN, shift, r.V, r.N, r.fx, r.fy, r.cx, r.cy, T, float(p.max_dist_m[k]),
@@ -332,7 +355,7 @@ class ICPTracker:
                 if stats[1] < 12:
                     why = f"only {int(stats[1])} ICP pairs at level {li}"
                     return _Registration(T, 0.0, 0.0, float("inf"), 0.0, False, why)
-                if li == 0 and R_wr is not None and self.manhattan is not None and p.manhattan_weight > 0:
+                if li == finest and R_wr is not None and self.manhattan is not None and p.manhattan_weight > 0:
                     if clusters is None:
                         R_wc = R_wr @ T[:3, :3]
                         clusters = axis_clusters(src.levels[-1].N, R_wc, self.manhattan, p.manhattan_angle_deg)
@@ -341,7 +364,7 @@ class ICPTracker:
                         lam = p.manhattan_weight * np.trace(Hm[3:, 3:]) / 3.0
                         Hm = Hm + lam * Hs
                         g = g + lam * gs
-                if li == 0 and src_planes and ref_planes:  # finest level only: ~0.4 ms per iteration in Python
+                if li == finest and src_planes and ref_planes:  # last level only: ~0.4 ms per iteration in Python
                     Hs, gs, _ = plane_normal_equations(src_planes, ref_planes, T, p.plane_angle_deg, p.plane_offset_m)
                     # Relative to ICP's own information per block (metres vs radians differ).
                     lt = p.plane_weight * np.trace(Hm[:3, :3]) / 3.0
@@ -540,14 +563,15 @@ class ICPTracker:
             self.prev_pose, self.gap, self.prev, self.prev_lost = predicted, 1, None, True
             return predicted, True, 0.0, f"only {frame.valid_share:.1%} of pixels have depth"
         reg = self.last_registration = self.register(
-            frame, self.ref, _inv(self.ref_pose) @ predicted, self.ref_pose[:3, :3]
+            frame, self.ref, _inv(self.ref_pose) @ predicted, self.ref_pose[:3, :3], self._stop
         )
         tight = self.velocity_measured and self.gap == 1
         pose, why = self._check(reg, self.ref_pose, predicted, tight)
         kf_why = ""
         if why and self.prev is not None and self.prev is not self.ref and not self.prev_lost:
             # The keyframe may be too far by now: the previous frame is the nearest view.
-            reg2 = self.register(frame, self.prev, _inv(self.prev_pose) @ predicted, self.prev_pose[:3, :3])
+            reg2 = self.register(frame, self.prev, _inv(self.prev_pose) @ predicted, self.prev_pose[:3, :3],
+                                 self._stop)
             pose2, why2 = self._check(reg2, self.prev_pose, predicted, tight)
             if not why2:
                 reg, pose, why, kf_why = reg2, pose2, "", "fallback"
@@ -569,10 +593,6 @@ class ICPTracker:
             self.prev_pose, self.gap, self.prev, self.prev_lost = predicted, 1, frame, True
             self.velocity_measured = False
             return predicted, True, reg.inlier_share, why
-        if self.gap == 1:  # after skipped frames the last velocity is kept
-            self.velocity = _inv(self.prev_pose) @ pose
-            self.velocity_measured = not self.prev_lost and not self.prev_relocalised
-        self.prev_relocalised = False
         rel = _inv(self.ref_pose) @ pose
         kf_why = kf_why or (
             "translation" if np.linalg.norm(rel[:3, 3]) > p.keyframe_translation_m
@@ -580,6 +600,22 @@ class ICPTracker:
             else "overlap" if reg.overlap < p.keyframe_min_overlap
             else ""
         )
+        if kf_why and self._stop > 0:
+            # refine_keyframes: the new keyframe's pose at the finest level, from the coarse one,
+            # against the frame it was registered to (the keyframe, or the previous frame).
+            base, base_pose = (self.prev, self.prev_pose) if kf_why == "fallback" else (self.ref, self.ref_pose)
+            reg_f = self.register(frame, base, _inv(base_pose) @ pose, base_pose[:3, :3], 0, 0)
+            pose_f, why_f = self._check(reg_f, base_pose, predicted, tight)
+            if why_f:
+                self.refine_failed += 1  # the coarse pose stays
+            else:
+                pose, reg = pose_f, reg_f
+                self.last_registration = reg_f
+                self.num_refined += 1
+        if self.gap == 1:  # after skipped frames the last velocity is kept
+            self.velocity = _inv(self.prev_pose) @ pose
+            self.velocity_measured = not self.prev_lost and not self.prev_relocalised
+        self.prev_relocalised = False
         if kf_why:
             self._new_keyframe(frame, color, depth, pose, kf_why, self.anchor)
         self.prev_pose, self.gap, self.prev, self.prev_lost = pose, 1, frame, False
@@ -713,7 +749,9 @@ def track_icp(
         notes.append(f"loop closure: {len(lc.candidates)} candidates, {len(lc.verified)} verified by ICP, "
                      f"{len(lc.kept)} kept by the pose graph ({time.perf_counter() - t0:.2f} s)")
     why = ", ".join(f"{k} {v}" for k, v in sorted(tracker.keyframe_reasons.items()))
+    refined = (f"; {tracker.num_refined} keyframes refined at the finest level ({tracker.refine_failed} refinements "
+               "failed the checks: coarse pose kept)") if params.refine_keyframes else ""
     notes.append(f"{tracker.num_keyframes} keyframes ({why or 'first only'}), {int(lost.sum())} frames lost, "
-                 f"{int(relocalised.sum())} relocalised")
+                 f"{int(relocalised.sum())} relocalised{refined}")
     return ICPTrackingResult(poses, lost, seconds, fitness, notes, relocalised,
                              np.array([kf.frame for kf in tracker.keyframes], int), loops)

@@ -1,11 +1,13 @@
 """The ICP tracker (tasks.icp_tracker) on exact renders of the box room of tests/scenes.py.
 
-Images are 320x240 (the tracker's default pyramid: 160x120, 80x60, 40x30), so the module runs in
-a few seconds once numba's cache is warm (a cold compile adds ~10-20 s).
+Images are 320x240 (the default pyramid on them: 160x120, 80x60, 40x30 for every frame, 320x240
+for the refinement of keyframes), so the module runs in a few seconds once numba's cache is warm
+(a cold compile adds ~10-20 s).
 """
 
 import inspect
 import math
+import re
 
 import numpy as np
 import pytest
@@ -201,10 +203,10 @@ def test_normal_equations_are_the_gradient(sequence, photometric):
 
 
 def test_vertex_and_normal_maps_of_a_wall(scene):
-    tr = ICPTracker(CAM)
+    tr = ICPTracker(CAM, ICPParams(finest_downsample=1))  # 320x240 input, a 160x120 finest level
     pose = wall_sequence(scene)[0]
     frame = tr.prepare(None, render_depth(scene, CAM, pose))
-    assert frame.levels[0].N is None  # made on demand
+    assert frame.levels[0].N is None and frame.levels[0].V is None  # made on demand (refine_keyframes)
     lvl = frame.with_finest_normals().levels[0]  # 160x120
     z = lvl.V[..., 2]
     assert (z > 0).all()
@@ -271,3 +273,37 @@ def test_fast_orbit_around_the_sphere_is_not_silently_wrong(scene):
     err = relative_errors(res.poses, gt)
     good = ~res.lost
     assert err[good, 0].max() < 0.01 and err[good, 1].max() < 1.0, (err, res.notes)
+
+
+def test_refine_keyframes_no_worse_than_coarse(scene):
+    # refine_keyframes: ordinary frames are registered down to 160x120 only (the coarse mode's
+    # cost), frames that become keyframes are refined at 320x240, so the keyframe chain (where drift
+    # accumulates) has the finest level's accuracy. Frequent keyframes and noisy depth make drift.
+    from tasks.trajectory_metrics import absolute_trajectory_error
+
+    gt = trajectory(40)
+    rng = np.random.default_rng(0)
+    frames = []
+    for T in gt:
+        c, d = render_rgbd(scene, T)
+        noisy = d + rng.normal(0.0, 1.0, d.shape).astype(np.float32) * 0.003 * d * d  # ~3 mm at 1 m
+        frames.append((c, np.where(d > 0, noisy, 0).astype(np.float32)))
+    common = dict(keyframe_translation_m=0.03, keyframe_rotation_deg=2.0)
+    coarse = ICPParams(pyramid_levels=3, finest_downsample=1, refine_keyframes=False, iterations=(10, 10, 6),
+                       max_dist_m=(0.10, 0.05, 0.025), source_stride=(1, 1, 1), **common)
+    refined = ICPParams(pyramid_levels=4, finest_downsample=0, refine_keyframes=True, iterations=(10, 10, 6, 4),
+                        max_dist_m=(0.10, 0.05, 0.025, 0.025), source_stride=(1, 1, 1, 1), **common)
+    res_c, res_r = run(frames, coarse), run(frames, refined)
+    assert not res_c.lost.any() and not res_r.lost.any(), (res_c.notes, res_r.notes)
+    assert len(res_r.keyframes) >= 5, res_r.notes
+    counts = [int(m.group(1)) for n in res_r.notes for m in [re.search(r"(\d+) keyframes refined", n)] if m]
+    assert counts and counts[0] >= 4, res_r.notes
+    ate_c = absolute_trajectory_error(res_c.poses, gt).rmse
+    ate_r = absolute_trajectory_error(res_r.poses, gt).rmse
+    print(f"ATE coarse {ate_c * 1e3:.3f} mm, refined {ate_r * 1e3:.3f} mm; {res_r.notes[-2:]}")
+    assert ate_r <= ate_c, (ate_r, ate_c)
+    # the lazy finest level: an ordinary frame's 320x240 vertex map is never made
+    tr = ICPTracker(CAM, refined)
+    assert tr.prepare(*frames[0]).levels[0].V is None
+    with pytest.raises(ValueError):
+        ICPParams(pyramid_levels=1, iterations=(4,), max_dist_m=(0.02,), source_stride=(1,), refine_keyframes=True)

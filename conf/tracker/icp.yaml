@@ -2,11 +2,14 @@
 # Every field of tasks.icp_tracker.ICPParams can be set here; the defaults are documented there.
 method: icp
 icp:
-  pyramid_levels: 3
-  finest_downsample: 1       # 640x480 input is tracked at 320x240 (-1: halve until at most finest_width wide)
-  finest_width: 160          # used with finest_downsample -1: 640x480 -> 160x120, 3x faster, 2x the drift over 1000 frames
+  pyramid_levels: 4          # 640x480 input: 320x240, 160x120, 80x60, 40x30
+  finest_downsample: -1      # halve the input until at most finest_width wide (640x480: finest level 320x240)
+  finest_width: 320          # (finest_downsample -1, finest_width 160, pyramid_levels 3: 160x120, 2x the drift over 1000 frames)
+  refine_keyframes: true     # ordinary frames stop at 160x120; keyframes are refined at 320x240 (half the CPU, same ATE)
   convergence_eps: 2.0e-4    # a level stops once the update is below (metres, radians)
-  iterations: [10, 6, 4]     # coarse to fine
+  iterations: [10, 10, 6, 4] # coarse to fine (the last: the keyframe refinement at 320x240)
+  max_dist_m: [0.10, 0.05, 0.025, 0.025]
+  source_stride: [1, 1, 1, 1]
   huber_m: 0.01
   depth_max_m: 5.0
   keyframe_translation_m: 0.20
