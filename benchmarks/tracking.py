@@ -128,6 +128,22 @@ ROOMS = {  # synthetic room variants: SyntheticConfig options over the defaults
 }
 
 
+def _read_rendered(path: Path, label: str, poses_key: str) -> "Data | None":
+    """Frames rendered by an earlier run (a complete Zarr group), or None."""
+    import zarr
+
+    if not path.exists():
+        return None
+    g = zarr.open_group(str(path), mode="r")
+    if not g.attrs.get("complete"):
+        return None
+    w, h, fx, fy, cx, cy = g.attrs["camera"]
+    cam = PinholeCamera(int(w), int(h), fx, fy, cx, cy)
+    colors = [np.ascontiguousarray(c, dtype=np.uint8) for c in g["color"][:]]
+    depths = [np.ascontiguousarray(d, dtype=np.float32) for d in g["depth"][:]]
+    return Data(label, cam, colors, depths, np.asarray(g[poses_key][:], dtype=np.float64), "ground truth")
+
+
 def load_synthetic(num_frames: int, seed: int, room: str = "default") -> Data:
     """The frames of a synthetic room, rendered once (~0.3 s of CPU per frame) into a Zarr store
     under ``artifacts/bench/`` and read back from there on later runs (same frames, bit for bit)."""
@@ -137,24 +153,14 @@ def load_synthetic(num_frames: int, seed: int, room: str = "default") -> Data:
 
     path = ROOT / "artifacts" / "bench" / f"tracking_{room}_seed{seed}_{num_frames}.zarr"
     label = f"synthetic seed={seed}" + ("" if room == "default" else f" room={room}")
-    if path.exists():
-        g = zarr.open_group(str(path), mode="r")
-        if g.attrs.get("complete"):
-            w, h, fx, fy, cx, cy = g.attrs["camera"]
-            cam = PinholeCamera(int(w), int(h), fx, fy, cx, cy)
-            colors = [np.ascontiguousarray(c, dtype=np.uint8) for c in g["color"][:]]
-            depths = [np.ascontiguousarray(d, dtype=np.float32) for d in g["depth"][:]]
-            return Data(label, cam, colors, depths, np.asarray(g["poses"][:], dtype=np.float64), "ground truth")
+    cached = _read_rendered(path, label, "poses")
+    if cached is not None:
+        return cached
     # benchmarks/mapping.py renders the same default room (SyntheticConfig(seed, num_frames)): reuse it
     shared = ROOT / "artifacts" / "bench" / f"mapping_seed{seed}_{num_frames}.zarr"
-    if room == "default" and shared.exists():
-        g = zarr.open_group(str(shared), mode="r")
-        if g.attrs.get("complete"):
-            w, h, fx, fy, cx, cy = g.attrs["camera"]
-            cam = PinholeCamera(int(w), int(h), fx, fy, cx, cy)
-            colors = [np.ascontiguousarray(c, dtype=np.uint8) for c in g["color"][:]]
-            depths = [np.ascontiguousarray(d, dtype=np.float32) for d in g["depth"][:]]
-            return Data(label, cam, colors, depths, np.asarray(g["gt_poses"][:], dtype=np.float64), "ground truth")
+    cached = _read_rendered(shared, label, "gt_poses") if room == "default" else None
+    if cached is not None:
+        return cached
     seq = open_synthetic_sequence(SyntheticConfig(seed=seed, num_frames=num_frames, **ROOMS[room]))
     cam = getattr(seq, "depth_camera", None) or getattr(seq, "camera")
     colors, depths, poses = [], [], []
