@@ -12,3 +12,11 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """The shared toy scene (``tests/nn/toy.py``), built once per test module."""
+    from tests.nn.toy import toy_scene
+
+    return toy_scene()

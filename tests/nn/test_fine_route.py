@@ -11,21 +11,10 @@ import torch.nn.functional as F
 from tasks.nn.checkpoints import config_from_dict, config_to_dict, load_model, save_checkpoint
 from tasks.nn.network_config import FINE_LEVEL, network_config
 from tasks.nn.sp_block import SemanticReconNet, project_to_view, voxel_centres
-from tasks.nn.sparse import SparseTensor
-from tasks.nn.toy_scene import make_toy_scene
+from tests.nn.toy import fresh
 
 ROUTES = ("head", "skip")
 C = 42  # the one-hot encoding: 41 NYU40 ids + probability
-
-
-@pytest.fixture(scope="module")
-def scene():
-    return make_toy_scene(voxel_size=0.1, num_views=3, image_hw=(48, 64),
-                          room=((0.0, 0.0, 0.0), (3.0, 2.5, 2.5)), seed=0)
-
-
-def fresh(x: SparseTensor) -> SparseTensor:
-    return SparseTensor(x.feats.clone(), x.coords.clone())
 
 
 def tiny(route: str, seed: int = 0, init: float = 0.0) -> SemanticReconNet:

@@ -14,21 +14,8 @@ from tasks.nn.resnet18_pyramid import (PyramidConfig, ResNet18, ResNet18Pyramid,
 from tasks.nn.sp_block import (SemanticReconNet, SPBlock, Views, project_to_view,
                                scale_intrinsics, voxel_centres)
 from tasks.nn.sparse import SparseTensor
-from tasks.nn.toy_scene import look_at, make_toy_scene
-
-ROOM = ((0.0, 0.0, 0.0), (3.0, 2.5, 2.5))
-
-
-
-
-@pytest.fixture(scope="module")
-def scene():
-    return make_toy_scene(voxel_size=0.1, num_views=3, image_hw=(48, 64), room=ROOM, seed=0)
-
-
-def fresh(x: SparseTensor) -> SparseTensor:
-    """The same voxels on a new coordinate manager."""
-    return SparseTensor(x.feats.clone(), x.coords.clone())
+from tasks.nn.toy_scene import look_at
+from tests.nn.toy import ROOM, fresh
 
 
 def small_block(**kw) -> SPBlock:

@@ -1,25 +1,12 @@
 """The SP-Block's forward pass in cacheable stages (pyramid, projection, DoT fusion, decoding):
 their composition is the forward pass, and a shifted voxel origin is honoured."""
 
-import pytest
 import torch
 
 from tasks.nn.network_config import network_config
 from tasks.nn.sp_block import SemanticReconNet
 from tasks.nn.sparse import SparseTensor
-from tasks.nn.toy_scene import make_toy_scene
-
-
-
-
-@pytest.fixture(scope="module")
-def scene():
-    return make_toy_scene(voxel_size=0.1, num_views=3, image_hw=(48, 64),
-                          room=((0.0, 0.0, 0.0), (3.0, 2.5, 2.5)), seed=0)
-
-
-def fresh(x: SparseTensor) -> SparseTensor:
-    return SparseTensor(x.feats.clone(), x.coords.clone())
+from tests.nn.toy import fresh
 
 
 def net(name="tiny") -> SemanticReconNet:
