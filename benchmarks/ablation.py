@@ -28,7 +28,9 @@ random view count; ``tasks.nn.training.Augment``), in folders ``<preset>-seed<s>
 ``--lr-schedule`` (default ``train.lr_schedule``) other than constant adds ``-<schedule><epochs>``
 to the folder (such a run is tied to its epoch count). ``--network small-fine`` ablates the
 network with the finest-level route of the views (``SPBlockConfig.fine_route``); its 3D variant
-``small-fine-3d`` is the same 3D branch as ``small-3d``. ``--test-views`` gives the network more
+``small-fine-3d`` is the same 3D branch as ``small-3d``. ``--network small-fine-pts`` reads the
+views at the mesh vertices in that route (``SPBlockConfig.fine_sampling``); with
+``--network-3d small-fine-3d --out outputs/ablation-fine`` it reuses that run's 3D variants. ``--test-views`` gives the network more
 (or fewer) views per held-out scene than it trained with (label fusion fuses every keyframe).
 
 Everything is cached in the store (scenes, network steps) and in ``--out`` (one training folder
@@ -69,6 +71,9 @@ def parse_args(argv=None):
     p.add_argument("--test-seeds", type=int, nargs="+", default=list(range(2000, 2005)))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds")
     p.add_argument("--network", default="small", help="preset (the 3D variant uses <preset>-3d)")
+    p.add_argument("--network-3d", default=None,
+                   help="preset of variant (a) (default <preset>-3d; e.g. small-fine-3d for "
+                        "small-fine-pts: the same 3D branch, so its trained folders are reused)")
     p.add_argument("--epochs", type=int, default=60)
     p.add_argument("--num-views", type=int, default=5)
     p.add_argument("--test-views", type=int, default=None,
@@ -130,7 +135,7 @@ def main(argv=None) -> None:
     pooled: dict[str, dict[int, np.ndarray]] = {v: {} for v in ORDER}
     test_views = args.num_views if args.test_views is None else args.test_views
     for seed in args.seeds:
-        ckpt_3d = train_variant(cfg, samples, f"{args.network}-3d", seed, args)
+        ckpt_3d = train_variant(cfg, samples, args.network_3d or f"{args.network}-3d", seed, args)
         ckpt_2d = train_variant(cfg, samples, args.network, seed, args)
         print(f"  testing seed {seed} on {len(args.test_seeds)} held-out scenes ...", flush=True)
         for variant in ORDER[:4]:

@@ -19,7 +19,9 @@ so theirs holds the digest of that (a retrained checkpoint reuses them). The che
 not in any key: a copy of the same file reuses everything. ``network.device`` / ``threads`` are
 not in the keys either. Arrays of a level are named by encoder level ``l`` (tensor stride 2**l):
 ``_l4`` holds pyramid level L1, ..., ``_l1`` L4; ``_l0`` the finest-level route (the views'
-encoded images at the stride-1 voxels, ``SPBlockConfig.fine_route``) when the checkpoint has it.
+encoded images at the stride-1 voxels, ``SPBlockConfig.fine_route``) when the checkpoint has it;
+that route reads the views at the mesh vertices (``surface_points`` in ``net_inputs``) when the
+checkpoint's ``fine_sampling`` is ``points``.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ from tasks import label_fusion, semantic_metrics
 from tasks.nn import checkpoints
 from tasks.nn.network_config import PAPER_LEVELS, NetworkConfig, encoder_level
 from tasks.nn.scene_inputs import make_views, select_views, train_ids_to_nyu40, voxelize_points
-from tasks.nn.sp_block import SemanticReconNet, Views
+from tasks.nn.sp_block import SemanticReconNet, SurfacePoints, Views
 from tasks.nn.sparse import SparseTensor
 
 VERSION = "1"  # of this module's logic (view choice, voxelisation call, what is stored)
@@ -116,6 +118,14 @@ def _voxels(ni: zarr.Group, device) -> tuple[SparseTensor, tuple[float, float, f
     return x, tuple(ni.attrs["origin"])
 
 
+def _surface(ni: zarr.Group, device) -> SurfacePoints | None:
+    """The mesh vertices and their voxel rows, when the finest-level route reads them."""
+    if "surface_points" not in ni:
+        return None
+    return SurfacePoints(torch.as_tensor(ni["surface_points"][:], device=device),
+                         torch.as_tensor(ni["point_to_voxel"][:], device=device))
+
+
 def _views(ni: zarr.Group, config: NetworkConfig, device) -> Views:
     depth = ni["view_depth"][:] if "view_depth" in ni else None
     return Views.from_semantic(
@@ -160,6 +170,8 @@ def compute_net_inputs(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: A
     w.put("coords", vox.coords)
     w.put("feats", vox.feats)
     w.put("point_to_voxel", vox.point_to_voxel)
+    if config.use_2d and config.fine_route != "none" and config.sp_block.fine_sampling == "points":
+        w.put("surface_points", np.asarray(vertices, np.float64))  # the finest-level route reads these
     w.attrs.update(voxel_size=vox.voxel_size, origin=[float(o) for o in vox.origin], use_2d=config.use_2d)
     if not config.use_2d:
         return  # the 3D branch alone reads no views: its inputs do not change with network.masks
@@ -199,7 +211,7 @@ def compute_projection(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: A
     if f"features_l{LEVELS[0]}" in py:  # views were given
         fmaps = [torch.as_tensor(py[f"features_l{lvl}"][:], device=device) for lvl in LEVELS]
         with _torch_threads(ctx.cfg):
-            volumes = model.sp_block.project(x, _views(ni, model.config, device), fmaps, origin)
+            volumes = model.sp_block.project(x, _views(ni, model.config, device), fmaps, origin, _surface(ni, device))
     for lvl, (rows, view, feats) in volumes.items():
         w.put(f"rows_l{lvl}", rows.cpu().numpy())
         w.put(f"view_l{lvl}", view.cpu().numpy())

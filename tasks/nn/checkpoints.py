@@ -37,8 +37,15 @@ class CheckpointError(ValueError):
     """A checkpoint file that cannot be used (corrupt, another format, incompatible weights)."""
 
 
+# Fields added after checkpoints were first written, with the default that reproduces the older
+# behaviour: left out at that default, so older files' config digests (cache keys) and training
+# identities (resume) stay as they were.
+_LATER_FIELDS = {"sp_block": {"fine_sampling": "centre"}}
+
+
 def config_to_dict(config: NetworkConfig) -> dict[str, Any]:
-    """Nested plain dict of a ``NetworkConfig`` (tuples as lists)."""
+    """Nested plain dict of a ``NetworkConfig`` (tuples as lists; later fields at their old
+    default left out)."""
     def plain(x):
         if isinstance(x, dict):
             return {k: plain(v) for k, v in x.items()}
@@ -46,7 +53,17 @@ def config_to_dict(config: NetworkConfig) -> dict[str, Any]:
             return [plain(v) for v in x]
         return x
 
-    return plain(asdict(config))
+    return without_later_defaults(plain(asdict(config)))
+
+
+def without_later_defaults(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` (a ``NetworkConfig`` as a nested dict) without the ``_LATER_FIELDS`` at their
+    old default (in place; returned)."""
+    for part, later in _LATER_FIELDS.items():
+        for name, default in later.items():
+            if d[part].get(name) == default:
+                del d[part][name]
+    return d
 
 
 def _build(cls, d: dict, nested: dict, where: str):

@@ -27,6 +27,7 @@ from tasks.nn.resnet18_pyramid import PyramidConfig, semantic_channels
 
 PAPER_LEVELS = (1, 2, 3, 4)
 FINE_ROUTES = ("none", "head", "skip")
+FINE_SAMPLINGS = ("centre", "points")
 FINE_LEVEL = 0  # the key of the finest-level route's features among the SP-Block's levels
 
 
@@ -62,7 +63,14 @@ class SPBlockConfig:
     encoding only; 0: off): the classifier's weights on the route start as the NYU40 ->
     ScanNet-20 map times ``fine_init`` on the mean channels (the route's other weights 0), so
     a fresh network starts from the pixel lookup instead of learning it from the few voxels of
-    each rare class.
+    each rare class. ``fine_sampling``: where the route reads the views: ``"centre"`` (the
+    voxel centre, as above) or ``"points"`` (the surface points a voxel was made from, e.g. the
+    TSDF mesh vertices, ``sp_block.SurfacePoints``; each point in B_k reads its own pixel, the
+    mean and max run over the (point, view) pairs, the count is that of distinct seeing views).
+    A voxel centre lies up to half a voxel diagonal off the surface, so near object borders it
+    reads the pixel of the surface behind or beside it; on the held-out synthetic rooms the
+    vertex lookup pooled per voxel scored 0.239 mIoU against 0.209 for the centre lookup
+    (``benchmarks/fine_lookup.py``).
     """
 
     pyramid: PyramidConfig = field(default_factory=PyramidConfig)
@@ -78,8 +86,11 @@ class SPBlockConfig:
     bn_momentum: float = 0.1
     fine_route: str = "none"
     fine_init: float = 0.0
+    fine_sampling: str = "centre"
 
     def __post_init__(self) -> None:
+        if self.fine_sampling not in FINE_SAMPLINGS:
+            raise ValueError(f"fine_sampling must be one of {FINE_SAMPLINGS}, got {self.fine_sampling!r}")
         if self.fine_route not in FINE_ROUTES:
             raise ValueError(f"fine_route must be one of {FINE_ROUTES}, got {self.fine_route!r}")
         if len(self.dot_channels) != 4:
@@ -147,7 +158,8 @@ class NetworkConfig:
 
 def _preset(name: str, unet: str, width: int, pyr: tuple, dot: tuple, voxel: float,
             image: tuple, in_channels: int = 3, num_classes: int = 20,
-            fine_route: str = "none", fine_init: float = 0.0) -> NetworkConfig:
+            fine_route: str = "none", fine_init: float = 0.0, fine_sampling: str = "centre"
+            ) -> NetworkConfig:
     return NetworkConfig(
         name=name,
         minkunet=minkunet_config(unet, in_channels=in_channels, num_classes=num_classes),
@@ -155,12 +167,12 @@ def _preset(name: str, unet: str, width: int, pyr: tuple, dot: tuple, voxel: flo
                                                      base_width=width, channels=pyr,
                                                      image_size=image),
                                dot_channels=dot, voxel_size=voxel, fine_route=fine_route,
-                               fine_init=fine_init))
+                               fine_init=fine_init, fine_sampling=fine_sampling))
 
 
-def _small_fine(name: str, route: str, init: float) -> NetworkConfig:
+def _small_fine(name: str, route: str, init: float, sampling: str = "centre") -> NetworkConfig:
     return _preset(name, "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.05, (120, 160),
-                   fine_route=route, fine_init=init)
+                   fine_route=route, fine_init=init, fine_sampling=sampling)
 
 
 NETWORK_PRESETS: dict[str, NetworkConfig] = {
@@ -177,6 +189,8 @@ NETWORK_PRESETS: dict[str, NetworkConfig] = {
     "small-fine": _small_fine("small-fine", "head", 4.0),
     "small-fine-rand": _small_fine("small-fine-rand", "head", 0.0),
     "small-fine-skip": _small_fine("small-fine-skip", "skip", 0.0),
+    # small-fine with the route reading the views at the surface points (mesh vertices)
+    "small-fine-pts": _small_fine("small-fine-pts", "head", 4.0, "points"),
 }
 
 
@@ -196,5 +210,5 @@ def network_config(name: str, **overrides) -> NetworkConfig:
     return replace(cfg, **overrides)
 
 
-__all__ = ["FINE_LEVEL", "FINE_ROUTES", "NETWORK_PRESETS", "PAPER_LEVELS", "NetworkConfig", "SPBlockConfig", "encoder_level",
+__all__ = ["FINE_LEVEL", "FINE_ROUTES", "FINE_SAMPLINGS", "NETWORK_PRESETS", "PAPER_LEVELS", "NetworkConfig", "SPBlockConfig", "encoder_level",
            "network_config"]

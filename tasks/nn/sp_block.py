@@ -41,9 +41,11 @@ different voxel grids.
     ``depth_tolerance * voxel_size``); a voxel in B_k takes the row of the pixel ``round(u),
     round(v)`` its centre projects to (the pixel the label test read). Over the views seeing a
     voxel, the mean and the max of those rows and the count of seeing views give ``2 C + 1``
-    features; voxels no view sees get 0. No learned weights: the route hands the classifier
-    (``"head"``) or the last decoder block (``"skip"``) what a pixel lookup would read. It is
-    level ``FINE_LEVEL`` (0) in the stages' dicts.
+    features; voxels no view sees get 0. With ``fine_sampling="points"`` the voxel's surface
+    points (``SurfacePoints``: the mesh vertices it was made from) are projected instead of its
+    centre, and mean / max run over the (point, view) pairs. No learned weights: the route
+    hands the classifier (``"head"``) or the last decoder block (``"skip"``) what a pixel
+    lookup would read. It is level ``FINE_LEVEL`` (0) in the stages' dicts.
 
 (d) ``SemanticReconNet(config)``: MinkUNet + SP-Block; ``forward(x, views)`` -> per-voxel
 logits (a ``SparseTensor`` on ``x``'s coordinates). ``config.use_2d=False`` builds the 3D
@@ -134,6 +136,21 @@ class Views:
         as_t = (lambda t: None if t is None else torch.as_tensor(t).to(labels.device))  # noqa
         return cls(images, labels, as_t(poses).float(), as_t(intrinsics).float(),
                    None if depth is None else as_t(depth).float(), as_t(batch))
+
+
+@dataclass
+class SurfacePoints:
+    """Points on the reconstructed surface inside the stride-1 voxels (the mesh vertices the
+    voxels were made from): ``points`` (P, 3) world (m), ``rows`` (P,) int64 the voxel row (into
+    the voxel tensor, whose batch index the point shares) of each point."""
+
+    points: torch.Tensor
+    rows: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if self.points.dim() != 2 or self.points.shape[1] != 3 or self.rows.shape != self.points.shape[:1]:
+            raise ValueError(f"SurfacePoints: points {tuple(self.points.shape)} and rows "
+                             f"{tuple(self.rows.shape)} must be (P, 3) and (P,)")
 
 
 def scale_intrinsics(K: torch.Tensor, sx: float, sy: float, alignment: str = "resize"
@@ -262,23 +279,31 @@ class SPBlock(nn.Module):
             return empty, empty, fmaps.new_zeros((0, fmaps.shape[1]))
         return torch.cat(rows), torch.cat(view), torch.cat(feats)
 
-    def fine_volume(self, coords: torch.Tensor, views: Views, origin=None
+    def fine_volume(self, coords: torch.Tensor, views: Views, origin=None,
+                    surface: "SurfacePoints | None" = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The finest-level route's per-view volume: (rows, view, feats) as ``volume``, for the
         stride-1 voxels ``coords``, ``feats`` (M, C) the encoded image's pixel at ``round(u),
-        round(v)`` (the pixel B_k's label test read)."""
+        round(v)`` (the pixel B_k's label test read). The positions projected are the voxel
+        centres, or with ``fine_sampling="points"`` and a ``surface`` its points (a voxel may
+        then appear several times per view, once per point in B_k)."""
         cfg = self.config
-        centres = voxel_centres(coords, 1, cfg.voxel_size, cfg.origin if origin is None else origin)
+        if cfg.fine_sampling == "points" and surface is not None:
+            positions, owner = surface.points.double(), surface.rows
+        else:
+            positions = voxel_centres(coords, 1, cfg.voxel_size, cfg.origin if origin is None else origin)
+            owner = torch.arange(len(coords), device=coords.device)
+        batch_of = coords[owner, 0]
         K = views.intrinsics.double()
         rows, view, feats = [], [], []
         for k in range(len(views)):
-            sel = (coords[:, 0] == views.batch[k]).nonzero(as_tuple=True)[0]
+            sel = (batch_of == views.batch[k]).nonzero(as_tuple=True)[0]
             depth = None if views.depth is None else views.depth[k]
-            idx, cam = project_to_view(centres[sel], views.poses[k], K[k], views.labels[k], depth,
+            idx, cam = project_to_view(positions[sel], views.poses[k], K[k], views.labels[k], depth,
                                        cfg.depth_tolerance * cfg.voxel_size, cfg.min_depth)
             u = torch.floor(K[k, 0, 0] * cam[:, 0] / cam[:, 2] + K[k, 0, 2] + 0.5).long()
             v = torch.floor(K[k, 1, 1] * cam[:, 1] / cam[:, 2] + K[k, 1, 2] + 0.5).long()
-            rows.append(sel[idx])
+            rows.append(owner[sel[idx]])
             view.append(torch.full_like(idx, k))
             feats.append(views.images[k][:, v, u].t())
         if not rows:
@@ -287,12 +312,15 @@ class SPBlock(nn.Module):
         return torch.cat(rows), torch.cat(view), torch.cat(feats)
 
     @staticmethod
-    def fine_pool(rows: torch.Tensor, feats: torch.Tensor, n: int) -> torch.Tensor:
-        """(n, 2 C + 1): per voxel the mean and the max of its views' rows and the count of
-        seeing views; 0 for voxels no view sees."""
-        count = feats.new_zeros(n).index_add_(0, rows, feats.new_ones(len(rows)))
+    def fine_pool(rows: torch.Tensor, view: torch.Tensor, feats: torch.Tensor, n: int) -> torch.Tensor:
+        """(n, 2 C + 1): per voxel the mean and the max of its (point, view) rows and the count
+        of distinct seeing views; 0 for voxels no view sees."""
         total = feats.new_zeros((n, feats.shape[1])).index_add_(0, rows, feats)
-        mean = total / count.clamp(min=1).unsqueeze(1)
+        pairs = feats.new_zeros(n).index_add_(0, rows, feats.new_ones(len(rows)))
+        mean = total / pairs.clamp(min=1).unsqueeze(1)
+        num_views = int(view.max()) + 1 if len(view) else 1
+        seeing = torch.unique(rows * num_views + view)  # distinct (voxel, view) pairs
+        count = feats.new_zeros(n).index_add_(0, seeing // num_views, feats.new_ones(len(seeing)))
         return torch.cat([mean, segment_max(feats, rows, n), count.unsqueeze(1)], dim=1)
 
     # The forward pass in stages, each cacheable on its own (flows/network_steps.py); forward()
@@ -321,11 +349,12 @@ class SPBlock(nn.Module):
         fine = (FINE_LEVEL,) if self.config.fine_route != "none" else ()
         return (*(encoder_level(i) for i in PAPER_LEVELS), *fine)
 
-    def project(self, x: SparseTensor, views: Views, fmaps: list[torch.Tensor], origin=None
+    def project(self, x: SparseTensor, views: Views, fmaps: list[torch.Tensor], origin=None,
+                surface: "SurfacePoints | None" = None
                 ) -> dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         """Stage 2: per encoder level, ``volume``'s (rows into the level's coordinates, view
         index, sampled features) of the (voxel, view) pairs in B_k; level 0 (the finest-level
-        route, when on): ``fine_volume``'s."""
+        route, when on): ``fine_volume``'s (reading ``surface`` with ``fine_sampling="points"``)."""
         strides = self.level_strides(x)
         out = {}
         for i, img_stride in zip(PAPER_LEVELS, self.pyramid.strides):
@@ -333,7 +362,7 @@ class SPBlock(nn.Module):
             s = strides[lvl]
             out[lvl] = self.volume(x.manager.coords(s), s, fmaps[i - 1], views, img_stride, origin)
         if FINE_LEVEL in self.levels:
-            out[FINE_LEVEL] = self.fine_volume(x.coords, views, origin)
+            out[FINE_LEVEL] = self.fine_volume(x.coords, views, origin, surface)
         return out
 
     def fuse(self, x: SparseTensor, volumes: dict | None) -> dict[int, torch.Tensor]:
@@ -360,8 +389,8 @@ class SPBlock(nn.Module):
             if volumes is None:
                 out[FINE_LEVEL] = x.feats.new_zeros((n, c))
             else:
-                rows, _, feats = volumes[FINE_LEVEL]
-                out[FINE_LEVEL] = self.fine_pool(rows, feats.to(x.feats.dtype), n)
+                rows, view, feats = volumes[FINE_LEVEL]
+                out[FINE_LEVEL] = self.fine_pool(rows, view, feats.to(x.feats.dtype), n)
         return out
 
     def extras(self, x: SparseTensor, pooled: dict[int, torch.Tensor]) -> dict[int, SparseTensor]:
@@ -371,10 +400,10 @@ class SPBlock(nn.Module):
         return {lvl: SparseTensor(f, stride=strides[lvl], manager=x.manager)
                 for lvl, f in pooled.items()}
 
-    def forward(self, x: SparseTensor, views: Views | None, origin=None
-                ) -> dict[int, SparseTensor]:
+    def forward(self, x: SparseTensor, views: Views | None, origin=None,
+                surface: "SurfacePoints | None" = None) -> dict[int, SparseTensor]:
         fmaps = self.feature_pyramid(views, x.feats.dtype)
-        volumes = None if fmaps is None else self.project(x, views, fmaps, origin)
+        volumes = None if fmaps is None else self.project(x, views, fmaps, origin, surface)
         return self.extras(x, self.fuse(x, volumes))
 
 
@@ -412,11 +441,14 @@ class SemanticReconNet(nn.Module):
                 if nyu40 < cfg.num_semantic_classes:
                     kernel[0, base + nyu40, train_id] = scale
 
-    def forward(self, x: SparseTensor, views: Views | None = None, origin=None) -> SparseTensor:
-        """``origin``: of ``x``'s voxel coordinates (None: ``config.sp_block.origin``)."""
+    def forward(self, x: SparseTensor, views: Views | None = None, origin=None,
+                surface: "SurfacePoints | None" = None) -> SparseTensor:
+        """``origin``: of ``x``'s voxel coordinates (None: ``config.sp_block.origin``);
+        ``surface``: the points ``x``'s voxels were made from (read by the finest-level route
+        with ``fine_sampling="points"``; None: the voxel centres are read)."""
         extra = None
         if self.sp_block is not None:
-            extra = self.sp_block(x, views, origin)
+            extra = self.sp_block(x, views, origin, surface)
         return self.decode(x, extra)
 
     def decode(self, x: SparseTensor, extra: dict[int, SparseTensor] | None) -> SparseTensor:
@@ -430,5 +462,5 @@ class SemanticReconNet(nn.Module):
         return self.unet(x, extra, head)
 
 
-__all__ = ["SPBlock", "SemanticReconNet", "Views", "project_to_view", "sample_features",
+__all__ = ["SPBlock", "SemanticReconNet", "SurfacePoints", "Views", "project_to_view", "sample_features",
            "scale_intrinsics", "voxel_centres"]

@@ -29,10 +29,11 @@ import torch.nn.functional as F
 
 from tasks import semantic_metrics
 from tasks.camera import PinholeCamera
+from tasks.nn.checkpoints import without_later_defaults
 from tasks.nn.network_config import NetworkConfig
 from tasks.nn.scene_inputs import (IGNORE_INDEX, NUM_TRAIN_CLASSES, VoxelInput, make_views,
                                    select_views, train_ids_to_nyu40)
-from tasks.nn.sp_block import SemanticReconNet, Views
+from tasks.nn.sp_block import SemanticReconNet, SurfacePoints, Views
 from tasks.nn.sparse import SparseTensor
 
 VERSION = "1"
@@ -166,6 +167,23 @@ def collate(samples: Sequence[SceneSample], views: Sequence[Views | None]
                                         cat("intrinsics"), depth, batch)
 
 
+def surface_of(samples: Sequence[SceneSample], model: SemanticReconNet | None = None
+               ) -> SurfacePoints | None:
+    """The kept points of ``samples`` as ``collate``'s batch's surface (rows offset by the voxel
+    counts before them); None when a scene kept none (the route then reads voxel centres) or
+    when ``model`` does not read surface points (``fine_sampling``)."""
+    if model is not None and (model.sp_block is None
+                              or model.config.sp_block.fine_sampling != "points"):
+        return None
+    if not samples or any(s.points is None for s in samples):
+        return None
+    offsets = np.cumsum([0] + [len(s.voxels) for s in samples[:-1]])
+    return SurfacePoints(
+        torch.as_tensor(np.concatenate([np.asarray(s.points[0], np.float64) for s in samples])),
+        torch.as_tensor(np.concatenate([np.asarray(s.voxels.point_to_voxel, np.int64) + o
+                                        for s, o in zip(samples, offsets)])))
+
+
 def scene_views(model: SemanticReconNet, sample: SceneSample, num_views: int, mode: str,
                 generator: torch.Generator | None = None) -> Views | None:
     """The views the network sees for ``sample`` (None for the 3D branch alone)."""
@@ -220,10 +238,10 @@ def _uniform(gen: torch.Generator, size: int = 1) -> np.ndarray:
 
 
 def _revoxelize(points: np.ndarray, feats: np.ndarray, targets: np.ndarray, voxel_size: float,
-                origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Voxels (coords (N, 4), mean feats (N, C), majority targets (N,)) of points with their
-    features and train ids (``IGNORE_INDEX`` allowed), as ``voxelize_points`` / ``voxel_targets``
-    (ties: the smaller id)."""
+                origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Voxels (coords (N, 4), mean feats (N, C), majority targets (N,), the voxel row (P,) of
+    each point) of points with their features and train ids (``IGNORE_INDEX`` allowed), as
+    ``voxelize_points`` / ``voxel_targets`` (ties: the smaller id)."""
     grid = np.floor((points - origin) / voxel_size).astype(np.int64)
     lo = grid.min(axis=0)
     g = grid - lo
@@ -246,7 +264,7 @@ def _revoxelize(points: np.ndarray, feats: np.ndarray, targets: np.ndarray, voxe
     y = (uniq // dims[2]) % dims[1]
     x = uniq // (dims[2] * dims[1])
     coords = np.stack([np.zeros(n, np.int64), x + lo[0], y + lo[1], z + lo[2]], axis=1)
-    return coords, out_feats.astype(np.float32), out_targets.astype(np.int64)
+    return coords, out_feats.astype(np.float32), out_targets.astype(np.int64), inverse.reshape(-1)
 
 
 def _scene_points(sample: SceneSample, origin: np.ndarray):
@@ -269,6 +287,7 @@ def augment_sample(sample: SceneSample, views: Views | None, aug: Augment, confi
         return sample, views
     origin = np.asarray(config.sp_block.origin, np.float64)
     coords, feats, targets = sample.voxels.coords, sample.voxels.feats, sample.targets
+    point_to_voxel, points = sample.voxels.point_to_voxel, sample.points
     if aug.geometric:
         angle = float(_uniform(gen)[0]) * 2 * np.pi if aug.rotate else 0.0
         s = 1.0 + (2 * float(_uniform(gen)[0]) - 1) * aug.scale if aug.scale > 0 else 1.0
@@ -283,8 +302,11 @@ def augment_sample(sample: SceneSample, views: Views | None, aug: Augment, confi
         if pfeats.shape[1] >= 6:
             pfeats = pfeats.copy()
             pfeats[:, 3:6] = pfeats[:, 3:6] @ R.T
-        coords, feats, targets = _revoxelize(pts, pfeats, np.asarray(ptargets, np.int64), vs,
-                                             origin)
+        coords, feats, targets, inverse = _revoxelize(pts, pfeats, np.asarray(ptargets, np.int64),
+                                                      vs, origin)
+        # kept points stay the scene's surface (SurfacePoints); sub-points of voxels do not
+        point_to_voxel, points = ((inverse, (pts, pfeats, ptargets)) if sample.points is not None
+                                  else (np.arange(len(coords)), None))
         if views is not None:
             Rt = torch.as_tensor(R, dtype=views.poses.dtype)
             ct = torch.as_tensor(centre, dtype=views.poses.dtype)
@@ -304,9 +326,8 @@ def augment_sample(sample: SceneSample, views: Views | None, aug: Augment, confi
             rgb = rgb + aug.color_noise * torch.randn(rgb.shape, generator=gen,
                                                       dtype=torch.float64).numpy()
         feats[:, :3] = np.clip(rgb, -0.5, 0.5).astype(np.float32)
-    vox = VoxelInput(coords, feats, np.arange(len(coords)), sample.voxels.voxel_size,
-                     sample.voxels.origin)
-    return SceneSample(sample.name, vox, targets, sample.keyframes), views
+    vox = VoxelInput(coords, feats, point_to_voxel, sample.voxels.voxel_size, sample.voxels.origin)
+    return SceneSample(sample.name, vox, targets, sample.keyframes, points=points), views
 
 
 def training_views(model: SemanticReconNet, sample: SceneSample, params: "TrainParams",
@@ -335,7 +356,7 @@ def predict(model: SemanticReconNet, sample: SceneSample, num_views: int) -> np.
     model.eval()
     try:
         x, _, views = collate([sample], [scene_views(model, sample, num_views, "spread")])
-        return model(x, views).feats.argmax(1).numpy()
+        return model(x, views, surface=surface_of([sample], model)).feats.argmax(1).numpy()
     finally:
         model.train(was_training)
 
@@ -363,7 +384,7 @@ def atomic_save(obj, path: str) -> None:
 
 
 def _config_dict(config: NetworkConfig) -> dict:
-    return dataclasses.asdict(config)
+    return without_later_defaults(dataclasses.asdict(config))
 
 
 @dataclass
@@ -466,7 +487,7 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
                                   params.epochs * len(progress.order))
                 for group in optimizer.param_groups:
                     group["lr"] = lr
-                logits = model(x, v).feats
+                logits = model(x, v, surface=surface_of(batch, model)).feats
                 loss = F.cross_entropy(logits, targets, ignore_index=IGNORE_INDEX)
                 optimizer.zero_grad(set_to_none=True)
                 value = loss.item()
@@ -509,4 +530,4 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
 
 __all__ = ["Augment", "Keyframes", "LR_SCHEDULES", "METRIC_COLUMNS", "SceneSample", "TrainParams", "TrainResult",
            "atomic_save", "augment_sample", "collate", "evaluate", "predict", "scene_views",
-           "train", "training_views", "voxel_confusion"]
+           "surface_of", "train", "training_views", "voxel_confusion"]

@@ -152,26 +152,33 @@ def test_the_default_run_uses_the_shipped_checkpoint_and_scores_its_labels(scene
     assert len(labels) == m["mesh_vertices"] and (labels > 0).any()
 
 
-def test_a_fine_route_checkpoint_stores_level_0_and_its_stages_give_forward(scene):
+@pytest.mark.parametrize("sampling", ["centre", "points"])
+def test_a_fine_route_checkpoint_stores_level_0_and_its_stages_give_forward(scene, sampling):
     """A checkpoint with the finest-level route (SPBlockConfig.fine_route) runs the same steps;
-    projection and dot hold its level 0 and decode's logits are the model's forward()."""
+    projection and dot hold its level 0 and decode's logits are the model's forward(); with
+    fine_sampling="points" net_inputs keeps the mesh vertices the route reads."""
     from dataclasses import replace
 
-    from flows.network_steps import _views, _voxels
+    from flows.network_steps import _surface, _views, _voxels
     from tasks.nn.checkpoints import load_model
 
     tiny = network_config("tiny")
-    cfg = replace(tiny, name="tiny-fine", sp_block=replace(tiny.sp_block, fine_route="head", fine_init=4.0))
+    cfg = replace(tiny, name=f"tiny-fine-{sampling}",
+                  sp_block=replace(tiny.sp_block, fine_route="head", fine_init=4.0, fine_sampling=sampling))
     torch.manual_seed(0)
-    ckpt = str(save_checkpoint(scene["root"] / "tiny_fine.pt", SemanticReconNet(cfg), cfg))
-    run = reconstruct(scene["cfg"](checkpoint=ckpt), str(scene["root"] / "fine"))
+    ckpt = str(save_checkpoint(scene["root"] / f"tiny_fine_{sampling}.pt", SemanticReconNet(cfg), cfg))
+    run = reconstruct(scene["cfg"](checkpoint=ckpt), str(scene["root"] / f"fine_{sampling}"))
     assert computed(run.metrics) == set(NETWORK_2D)  # a new network config: new inputs too
     store = ArtifactStore(scene["cfg"]().paths.store)
     art = {k: store.open(run.outcomes[k].ref) for k in ("net_inputs", "projection", "dot", "decode")}
-    n = art["net_inputs"]["coords"].shape[0]
+    ni = art["net_inputs"]
+    n = ni["coords"].shape[0]
     assert art["projection"]["feats_l0"].shape[1] == 42 and art["dot"]["pooled_l0"].shape == (n, 85)
+    assert ("surface_points" in ni) == (sampling == "points")
+    if sampling == "points":  # the mesh vertices, one per point_to_voxel row
+        assert ni["surface_points"].shape == (run.metrics["mesh_vertices"], 3)
     model, _ = load_model(ckpt)
-    x, origin = _voxels(art["net_inputs"], "cpu")
+    x, origin = _voxels(ni, "cpu")
     with torch.no_grad():
-        whole = model(x, _views(art["net_inputs"], model.config, "cpu"), origin).feats.numpy()
+        whole = model(x, _views(ni, model.config, "cpu"), origin, _surface(ni, "cpu")).feats.numpy()
     np.testing.assert_allclose(art["decode"]["logits"][:], whole, atol=1e-5)

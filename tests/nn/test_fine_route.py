@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 from tasks.nn.checkpoints import config_from_dict, config_to_dict, load_model, save_checkpoint
 from tasks.nn.network_config import FINE_LEVEL, network_config
-from tasks.nn.sp_block import SemanticReconNet, project_to_view, voxel_centres
+from tasks.nn.sp_block import SemanticReconNet, SurfacePoints, project_to_view, voxel_centres
 from tests.nn.toy import fresh
 
 ROUTES = ("head", "skip")
@@ -144,4 +144,89 @@ def test_checkpoints_carry_the_route_and_old_ones_load(tmp_path):
     old = config_from_dict(d)
     assert old == network_config("tiny") and old.fine_route == "none"
     shipped, _ = load_model("checkpoints/synthetic_small.pt")
-    assert shipped.config.name in ("small", "small-fine")
+    assert shipped.config.name in ("small", "small-fine", "small-fine-pts")
+    # fine_sampling came later: left out at its old default (so older files' digests and
+    # training identities stay), written when it is "points"
+    assert "fine_sampling" not in config_to_dict(network_config("small-fine"))["sp_block"]
+    pts = network_config("small-fine-pts")
+    assert pts.sp_block.fine_sampling == "points" and config_from_dict(config_to_dict(pts)) == pts
+    with pytest.raises(ValueError, match="fine_sampling"):
+        replace(pts.sp_block, fine_sampling="corners")
+
+
+def points_model(init: float = 0.0) -> SemanticReconNet:
+    cfg = network_config("tiny")
+    torch.manual_seed(0)
+    return SemanticReconNet(replace(cfg, sp_block=replace(cfg.sp_block, fine_route="head",
+                                                          fine_init=init, fine_sampling="points")))
+
+
+def test_points_sampling_with_one_point_at_each_centre_equals_centre_sampling(scene):
+    """fine_sampling="points" projects the surface points instead of the voxel centres: given
+    exactly the centres as points, the route's features are those of centre sampling."""
+    x = fresh(scene.voxels)
+    centres = SurfacePoints(voxel_centres(x.coords, 1, 0.1), torch.arange(len(x.coords)))
+    with torch.no_grad():
+        a = tiny("head").sp_block
+        b = points_model().sp_block
+        pa = a.fuse(x, a.project(x, scene.views, a.feature_pyramid(scene.views)))[FINE_LEVEL]
+        pb = b.fuse(x, b.project(x, scene.views, b.feature_pyramid(scene.views), surface=centres))
+    assert torch.equal(pa, pb[FINE_LEVEL])
+
+
+def test_points_sampling_reads_the_pixels_of_the_points_and_counts_views_once(scene):
+    """A voxel's route features are the mean / max over its (point, view) pairs in B_k, the
+    count that of distinct views; voxels whose points no view sees get 0."""
+    sp, views, x = points_model().sp_block, scene.views, fresh(scene.voxels)
+    centres = voxel_centres(x.coords, 1, 0.1)
+    offsets = torch.tensor([[-0.02, 0.01, 0.0], [0.02, -0.01, 0.01]], dtype=torch.float64)
+    pts = (centres[:, None, :] + offsets[None]).reshape(-1, 3)  # two points per voxel
+    rows = torch.arange(len(centres)).repeat_interleave(2)
+    with torch.no_grad():
+        pooled = sp.fuse(x, sp.project(x, views, sp.feature_pyramid(views),
+                                       surface=SurfacePoints(pts, rows)))[FINE_LEVEL]
+    pairs = torch.zeros(len(centres))
+    onehot = torch.zeros(len(centres), C - 1)
+    seen_by = torch.zeros(len(centres), len(views), dtype=torch.bool)
+    for k in range(len(views)):  # the B_k test on the points, by the SP-Block's own function
+        idx, cam = project_to_view(pts, views.poses[k], views.intrinsics[k], views.labels[k],
+                                   views.depth[k], 0.1, sp.config.min_depth)
+        K = views.intrinsics[k].double()
+        u = torch.floor(K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2] + 0.5).long()
+        v = torch.floor(K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2] + 0.5).long()
+        owner = rows[idx]
+        pairs.index_add_(0, owner, torch.ones(len(idx)))
+        onehot.index_add_(0, owner, F.one_hot(views.labels[k][v, u], C - 1).float())
+        seen_by[owner, k] = True
+    seen = pairs > 0
+    assert 0 < seen.sum() < len(seen)
+    assert torch.equal(pooled[~seen], torch.zeros_like(pooled[~seen]))
+    assert torch.equal(pooled[:, -1], seen_by.sum(1).float())  # views, not (point, view) pairs
+    assert torch.allclose(pooled[seen, :C - 1], onehot[seen] / pairs[seen, None], atol=1e-6)
+
+
+def test_training_and_prediction_read_the_kept_points(scene):
+    """Scenes that keep their points (mesh vertices) hand them to a points-sampling network, also
+    after geometric augmentation (re-voxelised with them); others read voxel centres."""
+    import numpy as np
+
+    from tasks.nn.training import Augment, SceneSample, augment_sample, surface_of
+    from tasks.nn.scene_inputs import VoxelInput
+
+    vox = scene.voxels
+    n = len(vox.coords)
+    centres = voxel_centres(vox.coords, 1, 0.1).numpy()
+    feats, targets = vox.feats.numpy(), scene.targets.numpy()
+    plain = SceneSample("s", VoxelInput(vox.coords.numpy(), feats, np.arange(n), 0.1, np.zeros(3)),
+                        targets)
+    kept = SceneSample("s", plain.voxels, targets, points=(centres, feats, targets))
+    model = points_model()
+    assert surface_of([plain], model) is None and surface_of([kept], tiny("head")) is None
+    s = surface_of([kept, kept], model)
+    assert s.points.shape == (2 * n, 3) and torch.equal(s.rows[n:], torch.arange(n) + n)
+    aug, _ = augment_sample(kept, None, Augment(rotate=True), model.config,
+                            torch.Generator().manual_seed(0))
+    s = surface_of([aug], model)
+    assert s is not None and s.rows.max() < len(aug.voxels) and len(s.rows) == n
+    grid = np.floor(s.points.numpy() / 0.1).astype(np.int64)  # each point lies in its voxel
+    assert np.array_equal(grid, aug.voxels.coords[s.rows.numpy(), 1:])
