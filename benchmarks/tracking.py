@@ -44,6 +44,8 @@ Run from the repository root:
     .venv/bin/python benchmarks/tracking.py --data synthetic --rooms default oblique fast --no-slow-peers
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/tracking.py --rooms default oblique fast --no-slow-peers --no-slam \
         --variants stride 160x120 previous "loop closure"     # the run in README.md
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/tracking.py --data synthetic --rooms default oblique fast --no-peers \
+        --variants "refine_keyframes off" coarsest    # CPU ms per frame against the v4 and v5 settings (issue 5)
 """
 
 from __future__ import annotations
@@ -430,7 +432,7 @@ REFINE = ICPParams(pyramid_levels=4, finest_downsample=1, refine_keyframes=True,
                    max_dist_m=(0.10, 0.05, 0.025, 0.025), source_stride=(1, 1, 1, 1))  # the default since v5
 # The v4 default: every frame registered 80x60 -> 320x240.
 V4 = ICPParams(pyramid_levels=3, refine_keyframes=False, iterations=(10, 6, 4), max_dist_m=(0.10, 0.05, 0.025),
-               source_stride=(1, 1, 1))
+               source_stride=(1, 1, 1), skip_coarsest_level=False)
 
 
 def bench(data: Data, args) -> None:
@@ -443,6 +445,8 @@ def bench(data: Data, args) -> None:
         "semrecon ICP, v4 + finest source stride 2": replace(V4, source_stride=(1, 1, 2)),
         "semrecon ICP, finest 160x120 (finest_width 160)": replace(V4, finest_downsample=-1, finest_width=160),
         "semrecon ICP, refine_keyframes with 6 steps at 80x60": replace(ICPParams(), iterations=(10, 6, 4, 4)),
+        "semrecon ICP, coarsest level on every frame (skip_coarsest_level off, v5)":
+            replace(ICPParams(), skip_coarsest_level=False),
         "semrecon ICP, previous default (v4, convergence 5e-5)": replace(V4, convergence_eps=5e-5),
         "semrecon ICP + photometric 3e-3": replace(ICPParams(), photometric_weight=3e-3),
         "semrecon ICP + Manhattan prior 0.01": replace(ICPParams(), manhattan_weight=0.01),

@@ -43,124 +43,160 @@ def icp_normal_equations(
     min_normal_cos)``; the source normal of pixel (v, u) is ``srcN[v >> n_shift, u >> n_shift]``,
     so a coarser level's normals can stand in (they cost a quarter). Weight: Huber(r, ``huber``)
     times (1 / z)^``weight_power`` (z of the source point: depth noise grows with z).
+
+    Two passes per row: the pairs' Jacobians, weights and residuals are gathered into a row
+    buffer first, then summed by ``_sum_row`` in a loop without branches, which the compiler
+    vectorises (~20% of the kernel's time at 160x120).
     """
+    ws = srcV.shape[1]
+    nrows = rows_out.shape[0]
+    # Rows in blocks of 8 with one buffer each (per pair: J (6), weight, residual): at 40x30 an
+    # allocation per row cost a quarter of the kernel.
+    for block in prange((nrows + 7) // 8):
+        J = np.empty((8, (ws + stride - 1) // stride))
+        for row in range(8 * block, min(8 * block + 8, nrows)):
+            _row_pairs(srcV, srcN, n_shift, refV, refN, fx, fy, cx, cy, T, max_dist, min_normal_cos, huber,
+                       weight_power, stride, row, J, rows_out[row])
+
+
+@njit(**OPTS)
+def _row_pairs(srcV, srcN, n_shift, refV, refN, fx, fy, cx, cy, T, max_dist, min_normal_cos, huber, weight_power,
+               stride, row, J, out):
+    """``icp_normal_equations`` for one row: its pairs into ``J``, their sums into ``out``."""
     H, W = refV.shape[0], refV.shape[1]
     hs, ws = srcV.shape[0], srcV.shape[1]
     hn, wn = srcN.shape[0], srcN.shape[1]
     r00, r01, r02, t0 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
     r10, r11, r12, t1 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
     r20, r21, r22, t2 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
-    nrows = rows_out.shape[0]
-    for row in prange(nrows):
-        h00 = h01 = h02 = h03 = h04 = h05 = h11 = h12 = h13 = h14 = h15 = 0.0
-        h22 = h23 = h24 = h25 = h33 = h34 = h35 = h44 = h45 = h55 = 0.0
-        g0 = g1 = g2 = g3 = g4 = g5 = 0.0
-        swrr = nin = sw = ntried = srr = nover = 0.0
-        v = row * stride
-        if v < hs:
-            for u in range(0, ws, stride):
-                pz = srcV[v, u, 2]
-                if pz <= 0.0:
-                    continue
-                ntried += 1.0
-                px = srcV[v, u, 0]
-                py = srcV[v, u, 1]
-                qx = r00 * px + r01 * py + r02 * pz + t0
-                qy = r10 * px + r11 * py + r12 * pz + t1
-                qz = r20 * px + r21 * py + r22 * pz + t2
-                if qz <= 1e-6:
-                    continue
-                iz = 1.0 / qz
-                fu = fx * qx * iz + cx + 0.5
-                fv = fy * qy * iz + cy + 0.5
-                if fu < 0.0 or fv < 0.0 or fu >= W or fv >= H:
-                    continue
-                iu = int(fu)
-                iv = int(fv)
-                nx = refN[iv, iu, 0]
-                ny = refN[iv, iu, 1]
-                nz = refN[iv, iu, 2]
-                if nx == 0.0 and ny == 0.0 and nz == 0.0:
-                    continue
-                nover += 1.0
-                r = nx * (qx - refV[iv, iu, 0]) + ny * (qy - refV[iv, iu, 1]) + nz * (qz - refV[iv, iu, 2])
-                if abs(r) > max_dist:
-                    continue
-                if min_normal_cos > -1.0:
-                    nv_ = min(v >> n_shift, hn - 1)
-                    nu_ = min(u >> n_shift, wn - 1)
-                    sx = srcN[nv_, nu_, 0]
-                    sy = srcN[nv_, nu_, 1]
-                    sz = srcN[nv_, nu_, 2]
-                    if sx == 0.0 and sy == 0.0 and sz == 0.0:
-                        continue
-                    c = nx * (r00 * sx + r01 * sy + r02 * sz) + ny * (r10 * sx + r11 * sy + r12 * sz) + nz * (
-                        r20 * sx + r21 * sy + r22 * sz
-                    )
-                    if c < min_normal_cos:
-                        continue
-                w = 1.0
-                ar = abs(r)
-                if ar > huber:
-                    w = huber / ar
-                if weight_power == 2.0:  # the default; pow() would cost as much as the rest
-                    w /= pz * pz
-                elif weight_power != 0.0:
-                    w *= pz ** (-weight_power)
-                j0 = nx
-                j1 = ny
-                j2 = nz
-                j3 = qy * nz - qz * ny
-                j4 = qz * nx - qx * nz
-                j5 = qx * ny - qy * nx
-                wj0 = w * j0
-                wj1 = w * j1
-                wj2 = w * j2
-                wj3 = w * j3
-                wj4 = w * j4
-                wj5 = w * j5
-                h00 += wj0 * j0; h01 += wj0 * j1; h02 += wj0 * j2; h03 += wj0 * j3; h04 += wj0 * j4; h05 += wj0 * j5
-                h11 += wj1 * j1; h12 += wj1 * j2; h13 += wj1 * j3; h14 += wj1 * j4; h15 += wj1 * j5
-                h22 += wj2 * j2; h23 += wj2 * j3; h24 += wj2 * j4; h25 += wj2 * j5
-                h33 += wj3 * j3; h34 += wj3 * j4; h35 += wj3 * j5
-                h44 += wj4 * j4; h45 += wj4 * j5
-                h55 += wj5 * j5
-                g0 += wj0 * r; g1 += wj1 * r; g2 += wj2 * r; g3 += wj3 * r; g4 += wj4 * r; g5 += wj5 * r
-                swrr += w * r * r; nin += 1.0; sw += w; srr += r * r
-        out = rows_out[row]
-        out[0] = h00
-        out[1] = h01
-        out[2] = h02
-        out[3] = h03
-        out[4] = h04
-        out[5] = h05
-        out[6] = h11
-        out[7] = h12
-        out[8] = h13
-        out[9] = h14
-        out[10] = h15
-        out[11] = h22
-        out[12] = h23
-        out[13] = h24
-        out[14] = h25
-        out[15] = h33
-        out[16] = h34
-        out[17] = h35
-        out[18] = h44
-        out[19] = h45
-        out[20] = h55
-        out[21] = g0
-        out[22] = g1
-        out[23] = g2
-        out[24] = g3
-        out[25] = g4
-        out[26] = g5
-        out[27] = swrr
-        out[28] = nin
-        out[29] = sw
-        out[30] = ntried
-        out[31] = srr
-        out[32] = nover
+    k = 0
+    ntried = nover = 0.0
+    v = row * stride
+    if v >= hs:  # a row beyond the source (a stride that does not divide its height)
+        for c in range(NSUM):
+            out[c] = 0.0
+        return
+    for u in range(0, ws, stride):
+        pz = srcV[v, u, 2]
+        if pz <= 0.0:
+            continue
+        ntried += 1.0
+        px = srcV[v, u, 0]
+        py = srcV[v, u, 1]
+        qx = r00 * px + r01 * py + r02 * pz + t0
+        qy = r10 * px + r11 * py + r12 * pz + t1
+        qz = r20 * px + r21 * py + r22 * pz + t2
+        if qz <= 1e-6:
+            continue
+        iz = 1.0 / qz
+        fu = fx * qx * iz + cx + 0.5
+        fv = fy * qy * iz + cy + 0.5
+        if fu < 0.0 or fv < 0.0 or fu >= W or fv >= H:
+            continue
+        iu = int(fu)
+        iv = int(fv)
+        nx = refN[iv, iu, 0]
+        ny = refN[iv, iu, 1]
+        nz = refN[iv, iu, 2]
+        if nx == 0.0 and ny == 0.0 and nz == 0.0:
+            continue
+        nover += 1.0
+        r = nx * (qx - refV[iv, iu, 0]) + ny * (qy - refV[iv, iu, 1]) + nz * (qz - refV[iv, iu, 2])
+        if abs(r) > max_dist:
+            continue
+        if min_normal_cos > -1.0:
+            nv_ = min(v >> n_shift, hn - 1)
+            nu_ = min(u >> n_shift, wn - 1)
+            sx = srcN[nv_, nu_, 0]
+            sy = srcN[nv_, nu_, 1]
+            sz = srcN[nv_, nu_, 2]
+            if sx == 0.0 and sy == 0.0 and sz == 0.0:
+                continue
+            c = nx * (r00 * sx + r01 * sy + r02 * sz) + ny * (r10 * sx + r11 * sy + r12 * sz) + nz * (
+                r20 * sx + r21 * sy + r22 * sz
+            )
+            if c < min_normal_cos:
+                continue
+        w = 1.0
+        ar = abs(r)
+        if ar > huber:
+            w = huber / ar
+        if weight_power == 2.0:  # the default; pow() would cost as much as the rest
+            w /= pz * pz
+        elif weight_power != 0.0:
+            w *= pz ** (-weight_power)
+        J[0, k] = nx
+        J[1, k] = ny
+        J[2, k] = nz
+        J[3, k] = qy * nz - qz * ny
+        J[4, k] = qz * nx - qx * nz
+        J[5, k] = qx * ny - qy * nx
+        J[6, k] = w
+        J[7, k] = r
+        k += 1
+    _sum_row(J, k, out)
+    out[30] = ntried
+    out[32] = nover
+
+
+@njit(**OPTS)
+def _sum_row(J, k, out):
+    """The row sums (columns 0-29 and 31 of the layout above) of the first ``k`` pairs of ``J``
+    (rows j0..j5, weight, residual)."""
+    h00 = h01 = h02 = h03 = h04 = h05 = h11 = h12 = h13 = h14 = h15 = 0.0
+    h22 = h23 = h24 = h25 = h33 = h34 = h35 = h44 = h45 = h55 = 0.0
+    g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+    swrr = sw = srr = 0.0
+    j0, j1, j2, j3, j4, j5, w, r = J[0], J[1], J[2], J[3], J[4], J[5], J[6], J[7]
+    for i in range(k):
+        ri = r[i]
+        wj0 = w[i] * j0[i]
+        wj1 = w[i] * j1[i]
+        wj2 = w[i] * j2[i]
+        wj3 = w[i] * j3[i]
+        wj4 = w[i] * j4[i]
+        wj5 = w[i] * j5[i]
+        h00 += wj0 * j0[i]; h01 += wj0 * j1[i]; h02 += wj0 * j2[i]
+        h03 += wj0 * j3[i]; h04 += wj0 * j4[i]; h05 += wj0 * j5[i]
+        h11 += wj1 * j1[i]; h12 += wj1 * j2[i]; h13 += wj1 * j3[i]; h14 += wj1 * j4[i]; h15 += wj1 * j5[i]
+        h22 += wj2 * j2[i]; h23 += wj2 * j3[i]; h24 += wj2 * j4[i]; h25 += wj2 * j5[i]
+        h33 += wj3 * j3[i]; h34 += wj3 * j4[i]; h35 += wj3 * j5[i]
+        h44 += wj4 * j4[i]; h45 += wj4 * j5[i]
+        h55 += wj5 * j5[i]
+        g0 += wj0 * ri; g1 += wj1 * ri; g2 += wj2 * ri; g3 += wj3 * ri; g4 += wj4 * ri; g5 += wj5 * ri
+        swrr += w[i] * ri * ri; sw += w[i]; srr += ri * ri
+    out[0] = h00
+    out[1] = h01
+    out[2] = h02
+    out[3] = h03
+    out[4] = h04
+    out[5] = h05
+    out[6] = h11
+    out[7] = h12
+    out[8] = h13
+    out[9] = h14
+    out[10] = h15
+    out[11] = h22
+    out[12] = h23
+    out[13] = h24
+    out[14] = h25
+    out[15] = h33
+    out[16] = h34
+    out[17] = h35
+    out[18] = h44
+    out[19] = h45
+    out[20] = h55
+    out[21] = g0
+    out[22] = g1
+    out[23] = g2
+    out[24] = g3
+    out[25] = g4
+    out[26] = g5
+    out[27] = swrr
+    out[28] = float(k)
+    out[29] = sw
+    out[31] = srr
+
 
 
 @njit(parallel=True, **OPTS)
@@ -419,3 +455,43 @@ def icp_gauss_newton(
         if m < eps:
             break
     return T, Hm, g, stats, steps, 0
+
+
+# Small per-frame helpers of the tracker in compiled code: each is a few numpy calls on 3x3 to
+# 6x6 arrays in Python, and numpy's per-call overhead (~1-3 us each here) made them 5-10x slower.
+@njit(**OPTS)
+def se3_inverse(T):
+    """Inverse of a rigid 4x4 transform."""
+    out = np.eye(4)
+    for a in range(3):
+        for b in range(3):
+            out[a, b] = T[b, a]
+    for a in range(3):
+        out[a, 3] = -(T[0, a] * T[0, 3] + T[1, a] * T[1, 3] + T[2, a] * T[2, 3])
+    return out
+
+
+@njit(**OPTS)
+def orthonormalized(T):
+    """T with its rotation block made orthonormal again by one Bjorck step R (3 I - R^T R) / 2:
+    a product of exact SE(3) exponentials is off by ~1e-15, which one step removes (the nearest
+    rotation, as an SVD would give)."""
+    R = T[:3, :3].copy()
+    M = 1.5 * np.eye(3) - 0.5 * (R.T @ R)
+    out = T.copy()
+    out[:3, :3] = R @ M
+    return out
+
+
+@njit(**OPTS)
+def conditioning(Hm, mean_z):
+    """min / max eigenvalue of the 6x6 Hessian with the rotation block scaled by ``mean_z``
+    (metres; so both blocks are in metres), 0 when the largest is not positive."""
+    D = np.array([1.0, 1.0, 1.0, 1.0 / mean_z, 1.0 / mean_z, 1.0 / mean_z])
+    A = np.empty((6, 6))
+    for a in range(6):
+        for b in range(6):
+            A[a, b] = Hm[a, b] * D[a] * D[b]
+    ev = np.linalg.eigvalsh(A)
+    return ev[0] / ev[-1] if ev[-1] > 0 else 0.0
+

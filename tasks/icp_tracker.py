@@ -21,7 +21,8 @@ Per frame:
    and plane-to-plane constraints between the frame's and the keyframe's dominant planes
    (``plane_weight``; both in ``tasks.icp_structure``); all off by default because
    ``benchmarks/tracking.py`` measured them to cost time without a consistent accuracy gain.
-   The initial guess is the constant-velocity prediction.
+   The initial guess is the constant-velocity prediction; once the velocity was measured, a
+   frame starts one level finer (``skip_coarsest_level``).
 3. Checks: a frame is lost when it has too little depth, too small an inlier share, too large a
    residual, a degenerate Hessian (a flat wall leaves the translation along it free), a result
    too far from the prediction (``max_jump_*``; tighter, ``max_deviation_*``, once the velocity
@@ -30,7 +31,8 @@ Per frame:
    farther; this catches ICP sliding along a surface that maps onto itself, such as a sphere
    orbited about its centre, where residual, inlier share and conditioning all look good). A
    failed registration to the keyframe is retried against the
-   previous frame (the nearest view); if that fails too, it is relocalised against the verified
+   previous frame (the nearest view), then (``refine_keyframes``) against the keyframe again from
+   the prediction with the two finest levels only; if that fails too, it is relocalised against the verified
    keyframes (``tasks.relocalisation``: ORB + RANSAC PnP, then ICP, both must agree); if that
    fails, the frame keeps the predicted pose, is flagged lost (never silently wrong) and
    tracking re-anchors on it. Keyframes anchored on a lost frame are not relocalisation targets.
@@ -71,13 +73,15 @@ from tasks.relocalisation import Features, RelocalisationParams
 from tasks import relocalisation as reloc
 from tasks.tracking import TrackingResult, rotation_deg
 
-VERSION = "5"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
+VERSION = "6"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
 # 3: old keyframes keep coarse pyramid levels only (relocalisation's ICP check runs on them);
 #    free-space and measured-velocity deviation checks (frames that slid along a symmetric surface)
 # 4: convergence_eps 2e-4, depth-only levels in one compiled call (icp_kernels.icp_gauss_newton),
 #    finest_downsample -1 / finest_width (an optional 160x120 finest level for 640x480 input)
 # 5: refine_keyframes on: 4 levels (10, 10, 6, 4); ordinary frames stop at 160x120, keyframes are
 #    refined at 320x240 (the finest level's vertex map is made lazily, for keyframes only)
+# 6: skip_coarsest_level (frames with a measured velocity start at 80x60); normal equations summed
+#    in two passes (a different summation order); free-space share on every 2nd pixel of 160x120
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,14 @@ class ICPParams:
     # The 80x60 level needs its 10 steps here: with 6 the coarse pose ends in a basin the 320x240
     # refinement does not leave (1000 frames: 2.04 mm). False: every frame down to the finest level.
     refine_keyframes: bool = True
+    # Frames whose constant-velocity prediction comes from a measured velocity (the previous two
+    # frames tracked) start one level finer (80x60 for 640x480 input): their result must land
+    # within max_deviation_m / _deg (3 cm, 3 deg) of the prediction or it fails the check, and the
+    # next level's gate (max_dist_m[1], 5 cm) already covers that, so the coarsest level's wider
+    # basin only adds ways to slide. benchmarks/tracking.py, 1000 frames: oblique room 0.84 mm and
+    # no frame lost (1.07 mm, frame 750 lost with the coarsest level), default / fast 0.91 / 0.72
+    # mm (0.93 / 0.72); and ~0.1 ms less per frame. Used only with at least two levels to register.
+    skip_coarsest_level: bool = True
     iterations: tuple[int, ...] = (10, 10, 6, 4)  # Gauss-Newton steps per level, coarse to fine (upper bound)
     max_dist_m: tuple[float, ...] = (0.10, 0.05, 0.025, 0.025)  # point-to-plane gate per level, metres
     source_stride: tuple[int, ...] = (1, 1, 1, 1)  # use every n-th source row and column per level
@@ -180,17 +192,16 @@ def _se3_exp(xi: np.ndarray) -> np.ndarray:
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
+    return K.se3_inverse(np.ascontiguousarray(T, dtype=np.float64))
 
 
-def _orthonormalize(T: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = T.copy()
-    out[:3, :3] = U @ Vt
-    return out
+def _motion(T: np.ndarray) -> tuple[float, float]:
+    """(translation in metres, rotation angle in degrees) of a 4x4 transform; the angle as
+    ``tasks.tracking.rotation_deg`` (atan2 of the skew part and the trace), in scalar Python:
+    it runs a few times per frame, and numpy's small-array calls cost a few us each."""
+    (a, b, c, x), (d, e, f, y), (g, h, i, z) = T[:3].tolist()
+    sin = 0.5 * math.sqrt((h - f) ** 2 + (c - g) ** 2 + (d - b) ** 2)
+    return math.sqrt(x * x + y * y + z * z), math.degrees(math.atan2(sin, 0.5 * (a + e + i - 1.0)))
 
 
 @dataclass
@@ -272,8 +283,13 @@ class ICPTracker:
             while w > params.finest_width and w // 2 >= 8:
                 w, self.finest_downsample = w // 2, self.finest_downsample + 1
         self._stop = 1 if params.refine_keyframes else 0  # finest level of ordinary frames
+        # First level of frames with a measured velocity (skip_coarsest_level), None: the coarsest.
+        n = params.pyramid_levels
+        self._start_tight = n - 2 if params.skip_coarsest_level and n - 2 >= self._stop + 1 else None
         self.num_refined = 0  # keyframes refined at the finest level (refine_keyframes)
         self.refine_failed = 0  # ... whose refinement failed the checks (the coarse pose kept)
+        self.num_retried = 0  # failed ordinary frames registered again at the finest levels (refine_keyframes)
+        self.num_rescued = 0  # ... whose retry passed the checks
         self._compiled_levels = True  # depth-only levels in one numba call (False: the Python loop, for comparisons)
 
     def prepare(self, color: Optional[np.ndarray], depth: np.ndarray) -> FramePyramid:
@@ -306,10 +322,10 @@ class ICPTracker:
         n = p.pyramid_levels
         finest = max(1 if ref.levels[0] is None else 0, min(stop, n - 1))
         start = n - 1 if start is None else max(min(start, n - 1), finest)
-        if finest == 0:
-            ref.with_finest_normals()
-            if src.levels[0].V is None:  # a lazy finest level (refine_keyframes)
-                src.with_finest_normals()
+        for li in range(start, finest - 1, -1):  # maps a pyramid left for later (FramePyramid.level_maps)
+            ref.level_maps(li)
+        if finest == 0 and src.levels[0].V is None:  # a lazy finest level (refine_keyframes): a keyframe-to-be
+            src.level_maps(0)
         stats = None
         Hm = None
         src_planes = ref_planes = None
@@ -321,14 +337,13 @@ class ICPTracker:
         for li in range(start, finest - 1, -1):  # coarse (index n-1) to fine (0, or 1 on a compact reference)
             k = n - 1 - li  # index into the coarse-to-fine parameter tuples
             s, r = src.levels[li], ref.levels[li]
-            # The source's finest normals (only for the normal-agreement gate) come from the next
-            # level: a quarter of the cost, and most frames never need their own.
-            if li > 0:
-                sN, shift = s.N, 0
-            elif n > 1:
-                sN, shift = src.levels[1].N, 1
+            # Source normals are only for the normal-agreement gate: the finest level (or a level
+            # whose normals were not made) uses the next level's, a quarter of the cost; most
+            # frames never need their own finest ones.
+            if li + 1 < n and (li == 0 or s.N is None):
+                sN, shift = src.level_maps(li + 1).N, 1
             else:
-                sN, shift = src.with_finest_normals().levels[0].N, 0
+                sN, shift = src.level_maps(li).N, 0
             stride = int(p.source_stride[k])
             rows = self._rows_buffer(("g", li, stride), (s.V.shape[0] + stride - 1) // stride)
             rows_p = self._rows_buffer(("p", li, stride), rows.shape[0]) if p.photometric_weight > 0 else None
@@ -392,21 +407,18 @@ class ICPTracker:
                 T = _se3_exp(xi) @ T
                 if np.max(np.abs(xi)) < p.convergence_eps:
                     break
-        T = _orthonormalize(T)
+        T = K.orthonormalized(T)
         inlier_share = float(stats[1] / max(stats[3], 1.0))
         overlap = float(stats[5] / max(stats[3], 1.0))
         rms = float(math.sqrt(stats[4] / max(stats[1], 1.0)))
         # Conditioning of the finest Hessian with rotations scaled by the mean depth (so both
         # blocks are in metres): a flat wall leaves three directions nearly free.
-        zs = src.levels[finest].V[..., 2]
-        zm = float(np.mean(zs[zs > 0])) if stats[3] > 0 else 1.0
-        D = np.array([1.0, 1.0, 1.0, 1.0 / zm, 1.0 / zm, 1.0 / zm])
-        ev = np.linalg.eigvalsh(Hm * np.outer(D, D))
-        cond = float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
+        zm = src.mean_depth(finest) if stats[3] > 0 else 0.0
+        cond = float(K.conditioning(np.ascontiguousarray(Hm), zm if zm > 0 else 1.0))
         lv = min(max(finest, 1), n - 1)  # level 1 (160x120 for 640x480 input): cheap and enough
         fs = _free_space_share(src.levels[lv].V, ref.levels[lv].V, ref.levels[lv].fx, ref.levels[lv].fy,
                                ref.levels[lv].cx, ref.levels[lv].cy, T, float(p.free_space_margin_m),
-                               float(p.free_space_margin_rel))
+                               float(p.free_space_margin_rel), _FREE_SPACE_STRIDE)
         return _Registration(T, inlier_share, overlap, rms, cond, bool(np.all(np.isfinite(T))), "", fs)
 
     # ------------------------------------------------------------------ tracking
@@ -417,7 +429,6 @@ class ICPTracker:
         the prediction comes from a measured velocity over one frame (``max_deviation_*``)."""
         p = self.params
         pose = base_pose @ reg.T
-        d = _inv(predicted) @ pose
         if not reg.ok:
             return pose, reg.why
         if reg.inlier_share < p.min_inlier_share:
@@ -426,13 +437,13 @@ class ICPTracker:
             return pose, f"ICP rms {reg.rms_m * 1e3:.1f} mm > {p.max_rms_m * 1e3:.1f} mm"
         if reg.conditioning < p.min_conditioning:
             return pose, f"degenerate geometry (conditioning {reg.conditioning:.1e} < {p.min_conditioning:.0e})"
-        if np.linalg.norm(d[:3, 3]) > p.max_jump_m or rotation_deg(d) > p.max_jump_deg:
-            return pose, f"jump of {np.linalg.norm(d[:3, 3]):.2f} m / {rotation_deg(d):.1f} deg from the prediction"
-        if tight and (np.linalg.norm(d[:3, 3]) > p.max_deviation_m or rotation_deg(d) > p.max_deviation_deg):
+        dt, dr = _motion(_inv(predicted) @ pose)
+        if dt > p.max_jump_m or dr > p.max_jump_deg:
+            return pose, f"jump of {dt:.2f} m / {dr:.1f} deg from the prediction"
+        if tight and (dt > p.max_deviation_m or dr > p.max_deviation_deg):
             # A camera does not change its velocity by this much in one frame; ICP slid along a
             # weakly constrained direction (a sphere orbited about its centre).
-            return pose, (f"deviation of {np.linalg.norm(d[:3, 3]):.2f} m / {rotation_deg(d):.1f} deg from the "
-                          "measured constant-velocity prediction")
+            return pose, f"deviation of {dt:.2f} m / {dr:.1f} deg from the measured constant-velocity prediction"
         if reg.free_space_share > p.max_free_space_share:
             # A surface that slides onto itself (a sphere orbited about its centre, a cylinder, a
             # corridor) keeps the point-to-plane residual, the inlier share and the Hessian good
@@ -539,6 +550,8 @@ class ICPTracker:
 
         # numba's thread count is per calling thread: set it for our kernels only.
         before = numba.get_num_threads()
+        if before == self._threads:  # setting it costs ~30 us a call
+            return self._track(color, depth)
         numba.set_num_threads(self._threads)
         try:
             return self._track(color, depth)
@@ -557,25 +570,40 @@ class ICPTracker:
             self.gap, self.num_keyframes, self.prev_lost = 1, 0, False
             self._new_keyframe(frame, color, depth, np.eye(4), "first", -1)
             return np.eye(4), False, 1.0, ""
-        predicted = self.prev_pose @ np.linalg.matrix_power(self.velocity, self.gap)
+        step = self.velocity if self.gap == 1 else np.linalg.matrix_power(self.velocity, self.gap)
+        predicted = self.prev_pose @ step
         if frame.valid_share < p.min_valid_depth_share:
             # Nothing to register; the keyframe stays (this frame could not anchor anything).
             self.prev_pose, self.gap, self.prev, self.prev_lost = predicted, 1, None, True
             return predicted, True, 0.0, f"only {frame.valid_share:.1%} of pixels have depth"
-        reg = self.last_registration = self.register(
-            frame, self.ref, _inv(self.ref_pose) @ predicted, self.ref_pose[:3, :3], self._stop
-        )
         tight = self.velocity_measured and self.gap == 1
+        start = self._start_tight if tight else None
+        reg = self.last_registration = self.register(
+            frame, self.ref, _inv(self.ref_pose) @ predicted, self.ref_pose[:3, :3], self._stop, start
+        )
         pose, why = self._check(reg, self.ref_pose, predicted, tight)
         kf_why = ""
         if why and self.prev is not None and self.prev is not self.ref and not self.prev_lost:
             # The keyframe may be too far by now: the previous frame is the nearest view.
             reg2 = self.register(frame, self.prev, _inv(self.prev_pose) @ predicted, self.prev_pose[:3, :3],
-                                 self._stop)
+                                 self._stop, start)
             pose2, why2 = self._check(reg2, self.prev_pose, predicted, tight)
             if not why2:
                 reg, pose, why, kf_why = reg2, pose2, "", "fallback"
                 self.last_registration = reg2
+        at_finest = False  # pose already from the finest level (no keyframe refinement needed)
+        if why and self._stop > 0 and reg.ok:  # a registration that ran but failed a check
+            # refine_keyframes: the coarse registration may have slid where the finest level
+            # holds (oblique room, 1000 frames, frame 750: 12 cm along a wall at 160x120). Retry
+            # once against the keyframe from the prediction with the two finest levels only: their
+            # narrow gates (max_dist_m) keep them near the prediction.
+            reg3 = self.register(frame, self.ref, _inv(self.ref_pose) @ predicted, self.ref_pose[:3, :3], 0, 1)
+            pose3, why3 = self._check(reg3, self.ref_pose, predicted, tight)
+            self.num_retried += 1
+            if not why3:
+                reg, pose, why, at_finest = reg3, pose3, "", True
+                self.last_registration = reg3
+                self.num_rescued += 1
         if why and self.params.relocalisation.enabled:
             found = self._relocalise(frame, color)
             if found is not None:
@@ -593,14 +621,14 @@ class ICPTracker:
             self.prev_pose, self.gap, self.prev, self.prev_lost = predicted, 1, frame, True
             self.velocity_measured = False
             return predicted, True, reg.inlier_share, why
-        rel = _inv(self.ref_pose) @ pose
+        rel_t, rel_r = _motion(_inv(self.ref_pose) @ pose)
         kf_why = kf_why or (
-            "translation" if np.linalg.norm(rel[:3, 3]) > p.keyframe_translation_m
-            else "rotation" if rotation_deg(rel) > p.keyframe_rotation_deg
+            "translation" if rel_t > p.keyframe_translation_m
+            else "rotation" if rel_r > p.keyframe_rotation_deg
             else "overlap" if reg.overlap < p.keyframe_min_overlap
             else ""
         )
-        if kf_why and self._stop > 0:
+        if kf_why and self._stop > 0 and not at_finest:
             # refine_keyframes: the new keyframe's pose at the finest level, from the coarse one,
             # against the frame it was registered to (the keyframe, or the previous frame).
             base, base_pose = (self.prev, self.prev_pose) if kf_why == "fallback" else (self.ref, self.ref_pose)
@@ -628,21 +656,28 @@ class ICPTracker:
             self.gap += 1
 
 
+# The free-space share is a ratio over the frame: every 2nd row and column of 160x120 (4800 points)
+# estimates it as well as all of them (the fast orbit of tests/test_icp_tracker.py: 11.5% against
+# 11.2% from every point, the limit is 4%), at a quarter of the ~0.15 ms per frame.
+_FREE_SPACE_STRIDE = 2
+
+
 class _NoStart(Exception):
     pass
 
 
 @njit(**K.OPTS)
-def _free_space_share(Vs, Vr, fx, fy, cx, cy, T, margin, rel):
-    """Share of the source points (vertex map ``Vs``, moved by ``T`` into the reference camera)
-    that land on a reference pixel with depth and lie in front of that surface by more than
-    max(margin, rel * z): points where the reference camera saw free space. Disocclusions put
-    source points behind the reference surface, not in front, so a right pose has almost none."""
+def _free_space_share(Vs, Vr, fx, fy, cx, cy, T, margin, rel, stride):
+    """Share of the source points (vertex map ``Vs``, every ``stride``-th row and column, moved by
+    ``T`` into the reference camera) that land on a reference pixel with depth and lie in front of
+    that surface by more than max(margin, rel * z): points where the reference camera saw free
+    space. Disocclusions put source points behind the reference surface, not in front, so a right
+    pose has almost none."""
     h, w = Vr.shape[0], Vr.shape[1]
     bad = 0
     total = 0
-    for v in range(Vs.shape[0]):
-        for u in range(Vs.shape[1]):
+    for v in range(0, Vs.shape[0], stride):
+        for u in range(0, Vs.shape[1], stride):
             z = Vs[v, u, 2]
             if z <= 0.0:
                 continue
@@ -652,10 +687,13 @@ def _free_space_share(Vs, Vr, fx, fy, cx, cy, T, margin, rel):
             qz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
             if qz <= 1e-6:
                 continue
-            ur = int(math.floor(fx * qx / qz + cx + 0.5))
-            vr = int(math.floor(fy * qy / qz + cy + 0.5))
-            if ur < 0 or ur >= w or vr < 0 or vr >= h:
+            iz = 1.0 / qz
+            fu = fx * qx * iz + cx + 0.5
+            fv = fy * qy * iz + cy + 0.5
+            if fu < 0.0 or fu >= w or fv < 0.0 or fv >= h:  # outside; inside, int() is floor
                 continue
+            ur = int(fu)
+            vr = int(fv)
             zr = Vr[vr, ur, 2]
             if zr <= 0.0:
                 continue
@@ -750,7 +788,8 @@ def track_icp(
                      f"{len(lc.kept)} kept by the pose graph ({time.perf_counter() - t0:.2f} s)")
     why = ", ".join(f"{k} {v}" for k, v in sorted(tracker.keyframe_reasons.items()))
     refined = (f"; {tracker.num_refined} keyframes refined at the finest level ({tracker.refine_failed} refinements "
-               "failed the checks: coarse pose kept)") if params.refine_keyframes else ""
+               f"failed the checks: coarse pose kept); {tracker.num_rescued} of {tracker.num_retried} failed frames "
+               "passed when registered again at the finest levels") if params.refine_keyframes else ""
     notes.append(f"{tracker.num_keyframes} keyframes ({why or 'first only'}), {int(lost.sum())} frames lost, "
                  f"{int(relocalised.sum())} relocalised{refined}")
     return ICPTrackingResult(poses, lost, seconds, fitness, notes, relocalised,

@@ -1,6 +1,7 @@
 """The ICP tracker (tasks.icp_tracker) on exact renders of the box room of tests/scenes.py.
 
-Images are 320x240 (the default pyramid on them: 160x120, 80x60, 40x30 for every frame, 320x240
+Images are 320x240 (the default pyramid on them: 160x120 and 80x60 for every frame, 40x30 until the
+velocity is measured (skip_coarsest_level), 320x240
 for the refinement of keyframes), so the module runs in a few seconds once numba's cache is warm
 (a cold compile adds ~10-20 s).
 """
@@ -307,3 +308,46 @@ def test_refine_keyframes_no_worse_than_coarse(scene):
     assert tr.prepare(*frames[0]).levels[0].V is None
     with pytest.raises(ValueError):
         ICPParams(pyramid_levels=1, iterations=(4,), max_dist_m=(0.02,), source_stride=(1,), refine_keyframes=True)
+
+
+def test_pyramid_ignores_non_finite_depth(sequence):
+    """NaN and inf depth read as invalid in the first (non-fastmath) halving: the same pyramid as
+    for the depth with them set to 0 beforehand."""
+    _, frames = sequence
+    depth = frames[0][1].copy()
+    depth[::7, ::5] = np.nan
+    depth[3::11, ::3] = np.inf
+    clean = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+    tr = ICPTracker(CAM)
+    a, b = tr.prepare(None, depth).with_finest_normals(), tr.prepare(None, clean).with_finest_normals()
+    assert a.valid_share == b.valid_share < 1.0
+    for la, lb in zip(a.levels, b.levels):
+        np.testing.assert_array_equal(la.V, lb.V)
+        np.testing.assert_array_equal(la.N, lb.N)
+
+
+def test_frames_with_a_measured_velocity_skip_the_coarsest_level(sequence, monkeypatch):
+    """skip_coarsest_level: after two tracked frames the 40x30 level is not run (the deviation
+    check bounds the result to 3 cm / 3 deg of the prediction anyway); same accuracy."""
+    gt, frames = sequence
+    widths = []
+    gauss_newton = K.icp_gauss_newton
+
+    def counted(*args):
+        widths.append(args[0].shape[1])
+        return gauss_newton(*args)
+
+    monkeypatch.setattr(K, "icp_gauss_newton", counted)
+    for skip in (True, False):
+        widths.clear()
+        res = run(frames, ICPParams(skip_coarsest_level=skip))
+        assert not res.lost.any(), res.notes
+        err = relative_errors(res.poses, gt)
+        assert err[:, 0].max() < 0.003 and err[:, 1].max() < 0.3, err
+        coarsest = widths.count(CAM.width // 8)  # 320x240 input: levels 320, 160, 80 and 40 pixels wide
+        if skip:
+            assert 1 <= coarsest <= 3, widths  # frames 1 and 2 (no measured velocity yet)
+        else:
+            assert coarsest == len(frames) - 1, widths
+    assert ICPTracker(CAM, ICPParams(pyramid_levels=2, iterations=(4, 4), max_dist_m=(0.05, 0.025),
+                                     source_stride=(1, 1)))._start_tight is None  # one level left

@@ -6,6 +6,7 @@ icp:
   finest_downsample: -1      # halve the input until at most finest_width wide (640x480: finest level 320x240)
   finest_width: 320          # (finest_downsample -1, finest_width 160, pyramid_levels 3: 160x120, 2x the drift over 1000 frames)
   refine_keyframes: true     # ordinary frames stop at 160x120; keyframes are refined at 320x240 (half the CPU, same ATE)
+  skip_coarsest_level: true  # frames with a measured velocity start at 80x60 (their result must stay within 3 cm / 3 deg anyway)
   convergence_eps: 2.0e-4    # a level stops once the update is below (metres, radians)
   iterations: [10, 10, 6, 4] # coarse to fine (the last: the keyframe refinement at 320x240)
   max_dist_m: [0.10, 0.05, 0.025, 0.025]
