@@ -12,9 +12,14 @@ errors) three ways:
   voxel-points  at the vertices, then the majority of a voxel's vertex labels copied to all of
                 them: what the route reads with ``fine_sampling="points"``
 
-No network is involved: this measures the input a network starts from (``fine_init``).
+These need no network: they measure the input a network starts from (``fine_init``).
+``--checkpoints`` adds networks run through the flow's network steps on the same scenes and masks
+(``--views`` spread keyframes), ``--untrained PRESET`` a freshly initialised one (torch seed 0,
+the route's classifier weights at ``fine_init``); the per-class table (Table II layout) shows
+where a network departs from the lookup.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/fine_lookup.py [--masks consistent|oracle]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/fine_lookup.py [--masks consistent|oracle] \
+        [--checkpoints outputs/ablation-fine/small-fine-pts-seed0-aug/model.pt] [--untrained small-fine-pts]
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 
 import numpy as np
 from omegaconf import OmegaConf
@@ -72,6 +78,18 @@ def scene_confusions(store, run, masks: str, voxel_size: float) -> dict[str, np.
             "voxel-points": confusion(voxel_majority(at_vertices, vox.point_to_voxel, len(vox)))}
 
 
+def untrained_checkpoint(preset: str) -> str:
+    """A checkpoint file of ``preset`` with fresh weights (torch seed 0), in a temporary folder."""
+    import torch
+
+    from tasks.nn.checkpoints import save_checkpoint
+    from tasks.nn.sp_block import SemanticReconNet
+
+    torch.manual_seed(0)
+    path = os.path.join(tempfile.mkdtemp(prefix="fine_lookup_"), f"untrained_{preset}.pt")
+    return str(save_checkpoint(path, SemanticReconNet(preset), preset, {"untrained": True}))
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--test-seeds", type=int, nargs="+", default=list(range(2000, 2005)))
@@ -79,22 +97,38 @@ def main(argv=None) -> None:
     p.add_argument("--voxel-size", type=float, default=0.05)
     p.add_argument("--out", default=os.path.join(ROOT, "outputs", "ablation-fine"),
                    help="folder of the ablation's scene runs (shared cache)")
+    p.add_argument("--checkpoints", nargs="*", default=[], help="networks to score beside the lookups")
+    p.add_argument("--untrained", default=None, help="also score this preset with fresh weights")
+    p.add_argument("--views", type=int, default=10, help="spread keyframes for the networks")
     args = p.parse_args(argv)
+    networks = {os.path.relpath(c, ROOT): c for c in args.checkpoints}
+    if args.untrained:
+        networks[f"untrained {args.untrained}"] = untrained_checkpoint(args.untrained)
     cfg = compose(["runner.progress=false", "segmenter=simulated", "network.checkpoint=null"],
                   config_name="train")
     store = ArtifactStore(cfg.paths.store)
-    pooled = {w: 0 for w in WAYS}
+    rows = (*WAYS, *networks)
+    pooled = {r: 0 for r in rows}
     for seed in args.test_seeds:
         scene = scene_config(cfg, seed)
         OmegaConf.update(scene, "network.checkpoint", None)
-        run = reconstruct(scene, os.path.join(args.out, "scenes", f"seed{seed}"))
-        conf = scene_confusions(store, run, args.masks, args.voxel_size)
-        pooled = {w: pooled[w] + conf[w] for w in WAYS}
-        print(f"scene {seed}: " + "  ".join(f"{w} {sm.miou(conf[w]):.4f}" for w in WAYS), flush=True)
-    print(f"\n{len(args.test_seeds)} held-out scenes, {args.masks} masks, {args.voxel_size * 100:g} cm voxels; "
-          "3D mIoU / mAcc on the GT vertices, confusions pooled")
-    for w in WAYS:
-        print(f"  {w:13s} mIoU {sm.miou(pooled[w]):.4f}  mAcc {sm.macc(pooled[w]):.4f}")
+        folder = os.path.join(args.out, "scenes", f"seed{seed}")
+        conf = scene_confusions(store, reconstruct(scene, folder), args.masks, args.voxel_size)
+        for name, path in networks.items():
+            for key, value in {"network.checkpoint": path, "network.num_views": args.views,
+                               "network.masks": args.masks}.items():
+                OmegaConf.update(scene, key, value)
+            run = reconstruct(scene, folder)
+            conf[name] = store.open(run.outcomes["net_score"].ref)["gt_confusion"][:]
+        pooled = {r: pooled[r] + conf[r] for r in rows}
+        print(f"scene {seed}: " + "  ".join(f"{r} {sm.miou(conf[r]):.4f}" for r in rows), flush=True)
+    print(f"\n{len(args.test_seeds)} held-out scenes, {args.masks} masks, {args.voxel_size * 100:g} cm voxels"
+          f"{f', {args.views} views for the networks' if networks else ''}; 3D mIoU / mAcc on the GT "
+          "vertices, confusions pooled")
+    for r in rows:
+        print(f"  {r:13s} mIoU {sm.miou(pooled[r]):.4f}  mAcc {sm.macc(pooled[r]):.4f}")
+    print("\nper-class IoU %")
+    print(sm.per_class_table(pooled, with_mean=True).to_string())
 
 
 if __name__ == "__main__":
