@@ -29,7 +29,7 @@ import numpy as np
 
 from tasks.camera import PinholeCamera
 
-VERSION = "1"
+VERSION = "2"  # 2: surface samples independent of the mesh's vertex / face order
 
 
 # --------------------------------------------------------------------------- sampling
@@ -48,7 +48,8 @@ def sample_surface(
 
     ``N = max(1, round(total_area * density_per_m2))``; faces are drawn with probability
     proportional to their area, points uniformly inside them (square-root barycentric trick).
-    The same ``seed`` gives the same points.
+    The same ``seed`` gives the same points, for the same surface listed in any vertex or face
+    order (``_canonical_triangles``); ``face_index`` refers to ``faces`` as given.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = _check_mesh(v, faces, "mesh")
@@ -61,14 +62,29 @@ def sample_surface(
     if not total > 0:
         raise ValueError("mesh has zero surface area")
     n = max(1, int(round(total * density_per_m2)))
+    order, corners = _canonical_triangles(v, f)
     rng = np.random.default_rng(seed)
-    face_idx = rng.choice(f.shape[0], size=n, p=areas / total)
+    pick = rng.choice(f.shape[0], size=n, p=areas[order] / total)
     r1, r2 = rng.random(n), rng.random(n)
     s = np.sqrt(r1)
     w = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)
-    tri = v[f[face_idx]]  # (n, 3 corners, 3)
-    points = np.einsum("nk,nkd->nd", w, tri)
-    return points, face_idx.astype(np.int64)
+    points = np.einsum("nk,nkd->nd", w, corners[pick])
+    return points, order[pick].astype(np.int64)
+
+
+def _canonical_triangles(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The faces in an order fixed by their geometry: ``(order (F,), corners (F, 3, 3))``, corners
+    of face ``order[i]`` sorted by (x, y, z), faces sorted by their sorted corners. Sampling in
+    this order makes the samples a function of the surface alone: Open3D's multi-threaded hash map
+    lists the same marching-cubes mesh in a different vertex and face order from run to run."""
+    corners = v[f]  # (F, 3, 3)
+    flat = corners.reshape(-1, 3)
+    tri = np.repeat(np.arange(len(f)), 3)
+    within = np.lexsort((flat[:, 2], flat[:, 1], flat[:, 0], tri)).reshape(-1, 3)
+    corners = flat[within]  # (F, 3, 3), each face's corners in (x, y, z) order
+    keys = corners.reshape(len(f), 9)
+    order = np.lexsort(keys.T[::-1])
+    return order, corners[order]
 
 
 # --------------------------------------------------------------------------- visibility

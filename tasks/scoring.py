@@ -23,7 +23,7 @@ import numpy as np
 from tasks import mesh_metrics, trajectory_metrics
 from tasks.camera import PinholeCamera, transform
 
-VERSION = "2"
+VERSION = f"3.m{mesh_metrics.VERSION}"  # with the mesh metrics' version: their samples are part of the result
 
 
 @dataclass

@@ -206,3 +206,20 @@ def test_observed_mask_checks_lengths_and_sizes():
         observed_mask(pts, [np.eye(4), np.eye(4)], (d for d in [depth]), CAM)
     with pytest.raises(ValueError, match="camera"):
         observed_mask(pts, [np.eye(4)], [np.ones((10, 10), np.float32)], CAM)
+
+
+def test_surface_samples_do_not_depend_on_the_order_of_vertices_and_faces():
+    """Open3D lists the same marching-cubes mesh in another vertex / face order from run to run:
+    the samples (and so accuracy) must be a function of the surface alone."""
+    v, f = grid_plane(6)
+    v = v + np.random.default_rng(1).normal(0, 0.01, v.shape)  # not flat: corners differ in z
+    rng = np.random.default_rng(0)
+    perm_v = rng.permutation(len(v))
+    inverse = np.argsort(perm_v)
+    f2 = inverse[f][rng.permutation(len(f))]  # the same triangles, renumbered and reordered
+    f2 = np.roll(f2, 1, axis=1)  # and their corners rotated
+    p1, i1 = sample_surface(v, f, density_per_m2=2000, seed=3)
+    p2, i2 = sample_surface(v[perm_v], f2, density_per_m2=2000, seed=3)
+    np.testing.assert_array_equal(p1, p2)
+    assert np.array_equal(np.sort(v[f[i1]].reshape(len(i1), -1), axis=1),
+                          np.sort(v[perm_v][f2[i2]].reshape(len(i2), -1), axis=1))  # face_index: as given
