@@ -20,7 +20,8 @@ runner:
 train:
   scenes: [1000, 1001]       # synthetic seeds (the demo scene is seed 0)
   val_scenes: [2000]
-  network: small             # preset of tasks/nn/network_config.py (a -3d suffix: 3D branch only)
+  network: small-fine-pts    # preset of tasks/nn/network_config.py: paper, mid, small, small-fine,
+                             # small-fine-pts (the shipped file's), tiny, ...; a -3d suffix: 3D branch only
   epochs: 10
   lr: 0.01                   # SGD, as the paper
   lr_schedule: constant      # constant (the paper) | poly (lr (1 - i/T)^0.9) | cosine, over T = all
@@ -62,7 +63,8 @@ hydra:
       The scene groups are those of `semrecon run`; the training options are under train.*.
     footer: |
       Examples:
-        semrecon train                                   # 2 scenes, the small preset, 10 epochs
+        semrecon train                                   # 2 scenes, the small-fine-pts preset, 10 epochs
         semrecon train 'train.scenes=[1000,1001,1002]' 'train.val_scenes=[2000]' train.epochs=60
         semrecon train train.network=small-3d            # the 3D branch alone (ablation baseline)
+        semrecon train train.network=paper               # the paper's channel sizes (a GPU's work)
       A rerun reuses the scenes (store) and resumes train.checkpoint_dir/last.pt (train.resume).
