@@ -75,6 +75,7 @@ def reconstruct(cfg: DictConfig, output_dir: str, step_runner: StepRunner = _dir
     for step in GEOMETRY_STEPS:
         outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
         outcomes[step.name], refs[step.name] = outcome, outcome.ref
+    ctx.pending.clear()  # a live TSDF volume that the tsdf step did not need (it was cached)
     # The 2D semantic steps need a segmenter; the oracle and simulated ones are built from the
     # dataset's 2D labels, so without labels (or with segmenter=none) they are not run. The model
     # segmenter needs none; only the 2D scores (mask_score) do.

@@ -41,6 +41,9 @@ class SceneContext:
     scene: str
     cfg: DictConfig
     progress: bool = True
+    # Results a step computed for a later step of this run, by name (the TSDF volume fused while
+    # the pose step tracked); the later step checks that they match its inputs before using them.
+    pending: dict = field(default_factory=dict)
 
     def bar(self, total: int, what: str) -> "tqdm | LogProgress":
         """Frame progress of one step (``runner.progress``, ``runner.frame_progress``): a tqdm bar where
@@ -284,8 +287,16 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
         params_cls, track, subtree = _TRACKERS[tcfg.method]()
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in OmegaConf.to_container(tcfg[subtree]).items()}
         frames_iter = ((bool(valid[i]), fr["color"][i], fr["depth"][i]) for i in range(n))
-        with ctx.bar(n, "tracking") as bar:
-            res = track(frames_iter, n, read_camera(fr), params_cls(**values), progress=bar.update)
+        params = params_cls(**values)
+        mode = live_mapping_mode(ctx, n, params)
+        with live_fusion(ctx, fr, n, mode) as live, ctx.bar(n, "tracking" if live is None else "tracking+tsdf") as bar:
+            res = track(frames_iter, n, read_camera(fr), params, progress=bar.update,
+                        on_frame=None if live is None else live.submit)
+            tracked_at = time.perf_counter()
+            if live is not None:
+                _finish_live(ctx, live, w, t0)
+        # The tracker's own rate: the time it waited for a lagging live fusion is the fusion's.
+        tracking_seconds = tracked_at - t0 - (live.wait_seconds if live is not None else 0.0)
         poses, lost = res.poses, res.lost
         if hasattr(res, "relocalised"):  # the ICP tracker: recovered frames and loop closures
             w.put("relocalised", res.relocalised)
@@ -295,7 +306,7 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
         w.put("frame_seconds", res.seconds.astype(np.float32))
     else:
         raise ValueError(f"tracker.method must be one of {sorted(_TRACKERS) + ['groundtruth', 'file']}, got {tcfg.method!r}")
-    seconds = time.perf_counter() - t0
+    seconds = tracking_seconds if tcfg.method in _TRACKERS else time.perf_counter() - t0
     k = ctx.cfg.keyframes
     keys = keyframes_task.select_keyframes(poses, k.mode, k.every_n, k.min_translation_m, k.min_rotation_deg)
     w.put("poses", poses)
@@ -304,6 +315,68 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
     tracked = int(np.all(np.isfinite(poses.reshape(n, -1)), axis=1).sum())
     w.attrs.update(method=str(tcfg.method), tracked_frames=tracked, lost_frames=int(lost.sum()))
     w.timings.update(tracking_seconds=seconds, fps=(tracked / seconds) if seconds > 0 else None)
+
+
+def live_mapping_mode(ctx: SceneContext, num_frames: int, params: Any) -> str | None:
+    """How the TSDF is fused while this pose step tracks (``runner.live_mapping``): "process",
+    "thread" or None (the tsdf step fuses after tracking, reading the frames again). ``auto``: a
+    child process for sequences of ``runner.live_mapping_process_min_frames`` or more where this
+    process may start one, else a thread. A child costs ~3 s to start (importing Open3D), a thread
+    shares the GIL: on the 150-frame demo a thread ran tracking + fusion at 31.8 fps, a child at
+    23.4 fps, one after the other 19.7 fps (DESIGN.md "Live mapping")."""
+    from tasks import live_fusion
+
+    mode = str(OmegaConf.select(ctx.cfg, "runner.live_mapping", default="off") or "off")
+    if mode not in ("auto", "off", *live_fusion.MODES):
+        raise ValueError(f"runner.live_mapping must be auto, process, thread or off, got {mode!r}")
+    if mode == "off":
+        return None
+    loop_closure = getattr(getattr(params, "loop_closure", None), "enabled", False)
+    if loop_closure:  # it moves the poses after the last frame: a live volume would be fused again
+        log.info("[%s] live mapping off: loop closure corrects the poses after the last frame", ctx.scene)
+        return None
+    if mode == "auto":
+        long = num_frames >= int(OmegaConf.select(ctx.cfg, "runner.live_mapping_process_min_frames", default=300))
+        return "process" if long and live_fusion.can_start_processes() else "thread"
+    if mode == "process" and not live_fusion.can_start_processes():
+        raise ValueError("runner.live_mapping=process: this is a daemonic worker process, which may not start "
+                         "one; use runner.live_mapping=thread or auto")
+    return mode
+
+
+class _NoLiveFusion:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+
+def live_fusion(ctx: SceneContext, fr: zarr.Group, num_frames: int, mode: str | None):
+    """The fusion beside the tracker (a context manager; None inside when ``mode`` is None)."""
+    if mode is None:
+        return _NoLiveFusion()
+    from tasks import live_fusion as lf
+
+    params = tsdf_task.TSDFParams(**OmegaConf.to_container(ctx.cfg.tsdf))
+    slots = int(OmegaConf.select(ctx.cfg, "runner.live_mapping_slots", default=8))
+    return lf.LiveFusion(read_camera(fr), params, num_frames, mode, slots)
+
+
+def _finish_live(ctx: SceneContext, live, w: ArtifactWriter, t0: float) -> None:
+    """Hand the live volume to the TSDF step. A fusion that failed is logged and left to the TSDF
+    step to redo after tracking (its own error, if any, is the one the user should see).
+    ``live_mapping_seconds``: tracking plus fusion plus marching cubes, end to end, from ``t0``."""
+    try:
+        result = live.finish()
+    except (RuntimeError, ValueError) as e:
+        log.warning("[%s] live mapping failed; the tsdf step fuses after tracking: %s", ctx.scene, e)
+        return
+    ctx.pending["tsdf"] = result
+    end_to_end = time.perf_counter() - t0
+    w.timings.update(live_mapping=result.mode, live_mapping_wait_seconds=round(result.wait_seconds, 3),
+                     live_mapping_seconds=round(end_to_end, 3),
+                     live_mapping_fps=result.fusion.num_integrated / end_to_end if end_to_end > 0 else None)
 
 
 def _poses_version(cfg: DictConfig) -> str:
@@ -321,12 +394,18 @@ def compute_tsdf(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifac
     poses = po["poses"][:]
     n = len(poses)
     params = tsdf_task.TSDFParams(**OmegaConf.to_container(ctx.cfg.tsdf))
-    frames_iter = (
-        (poses[i], fr["color"][i], fr["depth"][i]) if np.all(np.isfinite(poses[i])) else (poses[i], None, None)
-        for i in range(n)
-    )
-    with ctx.bar(n, "tsdf") as bar:
-        res = tsdf_task.fuse_tsdf(frames_iter, read_camera(fr), params, progress=bar.update)
+    live = ctx.pending.pop("tsdf", None)  # fused while the pose step tracked (runner.live_mapping)
+    if live is not None and live.matches(poses, params):
+        res = live.fusion
+        w.timings.update(live_mapping=live.mode, fusion_cpu_seconds=live.fusion_cpu_seconds)
+        log.info("[%s] tsdf    fused while tracking (%s)", ctx.scene, live.mode)
+    else:
+        frames_iter = (
+            (poses[i], fr["color"][i], fr["depth"][i]) if np.all(np.isfinite(poses[i])) else (poses[i], None, None)
+            for i in range(n)
+        )
+        with ctx.bar(n, "tsdf") as bar:
+            res = tsdf_task.fuse_tsdf(frames_iter, read_camera(fr), params, progress=bar.update)
     m = res.mesh
     w.put("vertices", m.vertices)
     w.put("faces", m.faces)

@@ -721,8 +721,13 @@ def track_icp(
     params: ICPParams = ICPParams(),
     progress: Optional[Callable[[int], None]] = None,
     prefetch: int = 4,
+    on_frame: Optional[Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]] = None,
 ) -> TrackingResult:
     """Track ``frames`` = iterable of (valid, color uint8 HxWx3, depth float32 metres) by ICP.
+
+    ``on_frame(i, pose, color, depth)`` (optional) is called for each tracked frame as soon as its
+    pose is known (the live mapping of ``tasks.live_fusion``); with loop closure on, the poses
+    returned differ from those handed to it.
 
     ``frames`` is read ``prefetch`` frames ahead in a background thread (``tasks.frames.prefetch``:
     decoding off the tracker's critical path; 0 = read in this thread).
@@ -763,6 +768,8 @@ def track_icp(
         else:
             tracker.skip()
         seconds[i] = time.perf_counter() - t0
+        if on_frame is not None and valid and np.isfinite(poses[i, 0, 0]):
+            on_frame(i, poses[i], color, depth)
         if progress:
             progress(1)
     if not started:

@@ -49,7 +49,7 @@ def sample_surface(
     ``N = max(1, round(total_area * density_per_m2))``; faces are drawn with probability
     proportional to their area, points uniformly inside them (square-root barycentric trick).
     The same ``seed`` gives the same points, for the same surface listed in any vertex or face
-    order (``_canonical_triangles``); ``face_index`` refers to ``faces`` as given.
+    order (``canonical_triangles``); ``face_index`` refers to ``faces`` as given.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = _check_mesh(v, faces, "mesh")
@@ -62,7 +62,7 @@ def sample_surface(
     if not total > 0:
         raise ValueError("mesh has zero surface area")
     n = max(1, int(round(total * density_per_m2)))
-    order, corners = _canonical_triangles(v, f)
+    order, corners = canonical_triangles(v, f)
     rng = np.random.default_rng(seed)
     pick = rng.choice(f.shape[0], size=n, p=areas[order] / total)
     r1, r2 = rng.random(n), rng.random(n)
@@ -72,7 +72,7 @@ def sample_surface(
     return points, order[pick].astype(np.int64)
 
 
-def _canonical_triangles(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def canonical_triangles(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The faces in an order fixed by their geometry: ``(order (F,), corners (F, 3, 3))``, corners
     of face ``order[i]`` sorted by (x, y, z), faces sorted by their sorted corners. Sampling in
     this order makes the samples a function of the surface alone: Open3D's multi-threaded hash map

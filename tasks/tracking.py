@@ -59,10 +59,13 @@ def track_rgbd_odometry(
     camera: PinholeCamera,
     params: OdometryParams = OdometryParams(),
     progress: Optional[Callable[[int], None]] = None,
+    on_frame: Optional[Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]] = None,
 ) -> TrackingResult:
     """Track ``frames`` = iterable of (valid, color uint8 HxWx3, depth float32 metres).
 
     The first valid frame defines the world frame (identity pose). Invalid frames get NaN poses.
+    ``on_frame(i, pose, color, depth)`` (optional) gets each tracked frame as soon as its pose is
+    known (the live mapping of ``tasks.live_fusion``).
     """
     import cv2
     import open3d as o3d
@@ -133,6 +136,8 @@ def track_rgbd_odometry(
                 ref_img, ref_pose = img, pose
             poses[i], fitness[i], prev_pose = pose, fit, pose
         seconds[i] = time.perf_counter() - t0
+        if on_frame is not None and valid:
+            on_frame(i, poses[i], color, depth)
         if progress:
             progress(1)
     if ref_img is None:

@@ -73,10 +73,10 @@ def sequence(scene):
     return gt, frames
 
 
-def run(frames, params=ICPParams(), valid=None):
+def run(frames, params=ICPParams(), valid=None, on_frame=None):
     valid = [True] * len(frames) if valid is None else valid
     gen = ((ok, c, d) for ok, (c, d) in zip(valid, frames))  # plain tuples: no ground truth in reach
-    return track_icp(gen, len(frames), CAM, params)
+    return track_icp(gen, len(frames), CAM, params, on_frame=on_frame)
 
 
 def test_recovers_known_trajectory(sequence):
@@ -96,7 +96,7 @@ def test_tracker_is_given_colour_and_depth_only():
     # stateful tracker's step takes colour and depth.
     assert list(inspect.signature(ICPTracker.track).parameters) == ["self", "color", "depth"]
     assert list(inspect.signature(track_icp).parameters) == ["frames", "num_frames", "camera", "params", "progress",
-                                                                "prefetch"]
+                                                                "prefetch", "on_frame"]  # on_frame: poses go out only
 
 
 def test_invalid_frames_get_nan_poses(sequence):
@@ -351,3 +351,15 @@ def test_frames_with_a_measured_velocity_skip_the_coarsest_level(sequence, monke
             assert coarsest == len(frames) - 1, widths
     assert ICPTracker(CAM, ICPParams(pyramid_levels=2, iterations=(4, 4), max_dist_m=(0.05, 0.025),
                                      source_stride=(1, 1)))._start_tight is None  # one level left
+
+
+def test_on_frame_gets_each_tracked_frame_with_the_pose_returned_for_it(sequence):
+    gt, frames = sequence
+    valid = [True] * N
+    valid[4] = False
+    seen = {}
+    res = run(frames, valid=valid, on_frame=lambda i, pose, color, depth: seen.setdefault(i, (pose.copy(), depth)))
+    assert sorted(seen) == [i for i in range(N) if valid[i]]
+    for i, (pose, depth) in seen.items():
+        np.testing.assert_array_equal(pose, res.poses[i])
+        assert depth is frames[i][1]  # the frame as read, for the fusion beside the tracker

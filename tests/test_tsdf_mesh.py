@@ -47,3 +47,14 @@ def test_mesh_colours_come_from_the_frames(exact_frames):
     red = [(T, np.broadcast_to(np.array([200, 10, 10], np.uint8), c.shape).copy(), d) for T, c, d in frames[:3]]
     res = fuse_tsdf(red, CAM, TSDFParams(voxel_size=0.04))
     assert np.abs(res.mesh.colors.astype(int) - [200, 10, 10]).max() <= 2
+
+
+def test_depth_goes_to_open3d_as_rounded_millimetres_with_nan_and_negative_as_no_measurement():
+    from tasks.tsdf_mesh import depth_to_mm
+
+    d = np.array([[np.nan, -0.5, 0.0, 0.0004, 0.0005, 0.0015, 0.0025, 1.2344, 1.2346, 65.534, 70.0, np.inf]], np.float32)
+    out = np.empty(d.shape, np.uint16)
+    depth_to_mm(d, out)
+    assert out.tolist() == [[0, 0, 0, 0, 0, 2, 2, 1234, 1235, 65534, 65535, 65535]]  # halves to even, as np.rint
+    with pytest.raises(ValueError, match="depth image is 12x1, the camera 2x2"):
+        depth_to_mm(d, np.empty((2, 2), np.uint16))

@@ -13,7 +13,7 @@ from flows.steps import LogProgress, frame_progress_mode
 from tests.flows.test_batch import batch_cfg
 
 TINY = ["dataset.num_frames=6", "runner.progress=true"]
-LINE = re.compile(r"\[(room\d{4})\] (frames|tracking|tsdf) (\d+)/(\d+) frames")
+LINE = re.compile(r"\[(room\d{4})\] (frames|tracking\+tsdf|tracking|tsdf) (\d+)/(\d+) frames")
 
 
 def _lines(text: str) -> set[tuple[str, str, int, int]]:
@@ -51,8 +51,9 @@ def test_a_sequential_batch_draws_frame_bars_and_progress_false_draws_none(tmp_p
     run_batch(batch_cfg(tmp_path, *TINY, "batch.seeds=[0]", "runner.orchestrator=none", "batch.runner=sequential"))
     err = capsys.readouterr().err
     assert "scenes:" in err  # the scene bar ...
-    for step in ("frames", "tracking", "tsdf"):  # ... and one per step, for the running scene
-        assert re.search(rf"room0000 {step}:\s+\d+%\|.*\| \d+/6 ", err), step
+    # ... and one per step, for the running scene (the TSDF is fused while tracking: runner.live_mapping)
+    for step in ("frames", "tracking+tsdf"):
+        assert re.search(rf"room0000 {re.escape(step)}:\s+\d+%\|.*\| \d+/6 ", err), step
 
     run_batch(batch_cfg(tmp_path, *TINY, "batch.seeds=[1]", "runner.orchestrator=none", "batch.runner=sequential",
                         "runner.progress=false"))  # fmt: skip
@@ -66,7 +67,7 @@ def test_process_workers_write_frame_lines_not_bars_to_the_drivers_stderr(tmp_pa
     assert run_batch(cfg).rows[0]["status"] == "ok"
     err = capfd.readouterr().err
     lines = _lines(err)
-    for step in ("frames", "tracking", "tsdf"):
+    for step in ("frames", "tracking+tsdf"):
         assert ("room0000", step, 6, 6) in lines, (step, sorted(lines))
     assert "room0000 tsdf:" not in err  # no bar drawn from the worker
     assert "[room0000] tsdf   computed in" in err  # the step lines come along
@@ -94,6 +95,6 @@ def test_dask_workers_send_frame_lines_and_step_lines_to_the_drivers_log(prefect
         logger.setLevel(level)
     driver = "\n".join(r.getMessage() for r in records.records)  # records logged in the driver process
     lines = _lines(driver)
-    for step in ("frames", "tracking", "tsdf"):
+    for step in ("frames", "tracking+tsdf"):
         assert ("room0000", step, 6, 6) in lines, (step, sorted(lines))
     assert "[room0000] tsdf   computed in" in driver

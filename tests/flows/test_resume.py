@@ -61,6 +61,6 @@ def test_sigkill_in_the_middle_of_the_tsdf_step_then_rerun(tmp_path, small_cfg):
     va, vb = _sorted_vertices(ga["tsdf"]), _sorted_vertices(gb["tsdf"])
     assert va.shape == vb.shape
     np.testing.assert_allclose(va, vb, atol=1e-6)
-    # The accuracy samples the surface in a canonical face order (mesh_metrics._canonical_triangles), so the same
+    # The accuracy samples the surface in a canonical face order (mesh_metrics.canonical_triangles), so the same
     # mesh in another vertex / face order scores the same (it differed by up to ~4 % when sampled in face order).
     assert abs(resumed["recon_accuracy_m"] - clean["recon_accuracy_m"]) < 1e-4 * clean["recon_accuracy_m"]
