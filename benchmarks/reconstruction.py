@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/reconstruction.py [--seeds 0 1 2] [--frames 150] [--store /tmp/semrecon-bench]
 
 For each synthetic seed (640x480, 2 cm voxels): exact depth + ground-truth poses, default noise +
-ground-truth poses, default noise + the default tracker; then the real Augmented ICL-NUIM
+ground-truth poses, default noise + the default tracker, without and with loop closure; then the real Augmented ICL-NUIM
 livingroom1 frames in ../shared/data (when present) with the default tracker, scored against the
 Open3D estimate that ships with them (a peer, not ground truth). Steps are cached in --store, so a
 rerun only reprints. Runs without Prefect (runner.orchestrator=none): the same steps and cache.
@@ -46,6 +46,7 @@ def main() -> None:
             ("exact depth, GT poses", ["dataset.noise=false", "tracker=groundtruth"]),
             ("noisy depth, GT poses", ["tracker=groundtruth"]),
             ("noisy depth, tracker", []),
+            ("noisy depth, + loop closure", ["tracker.icp.loop_closure.enabled=true"]),
         ):
             m = run(base + extra, args.store)
             rows.append((f"room{seed:04d}", name, m))
@@ -53,6 +54,9 @@ def main() -> None:
         ref = os.path.join(LIVINGROOM, "open3d_estimated_trajectory.log")
         m = run(["dataset=redwood", f"dataset.root={LIVINGROOM}", f"scoring.reference_trajectory={ref}"], args.store)
         rows.append(("livingroom1 (211 real frames)", "tracker vs Open3D estimate", m))
+        m = run(["dataset=redwood", f"dataset.root={LIVINGROOM}", f"scoring.reference_trajectory={ref}",
+                 "tracker.icp.loop_closure.enabled=true"], args.store)
+        rows.append(("livingroom1 (211 real frames)", "+ loop closure", m))
     print(f"{'scene':<30} {'setting':<28} {'ATE cm':>7} {'vsRef cm':>8} {'acc cm':>7} {'acc/vox':>7} "
           f"{'compl cm':>8} {'F@5cm':>6} {'lost':>4} {'trk fps':>7} {'tsdf fps':>8}")  # fmt: skip
     for scene, name, m in rows:

@@ -444,6 +444,7 @@ def bench(data: Data, args) -> None:
         "semrecon ICP, every frame at 320x240 (refine_keyframes off, v4 default)": V4,
         "semrecon ICP, v4 + finest source stride 2": replace(V4, source_stride=(1, 1, 2)),
         "semrecon ICP, finest 160x120 (finest_width 160)": replace(V4, finest_downsample=-1, finest_width=160),
+        "semrecon ICP, keyframe ORB made with each keyframe (v6)": ICPParams(relocalisation={"lazy_features": False}),
         "semrecon ICP, refine_keyframes with 6 steps at 80x60": replace(ICPParams(), iterations=(10, 6, 4, 4)),
         "semrecon ICP, coarsest level on every frame (skip_coarsest_level off, v5)":
             replace(ICPParams(), skip_coarsest_level=False),

@@ -73,7 +73,7 @@ from tasks.relocalisation import Features, RelocalisationParams
 from tasks import relocalisation as reloc
 from tasks.tracking import TrackingResult, rotation_deg
 
-VERSION = "6"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
+VERSION = "7"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
 # 3: old keyframes keep coarse pyramid levels only (relocalisation's ICP check runs on them);
 #    free-space and measured-velocity deviation checks (frames that slid along a symmetric surface)
 # 4: convergence_eps 2e-4, depth-only levels in one compiled call (icp_kernels.icp_gauss_newton),
@@ -82,6 +82,8 @@ VERSION = "6"  # 2: relocalisation of lost frames (on by default), loop closure 
 #    refined at 320x240 (the finest level's vertex map is made lazily, for keyframes only)
 # 6: skip_coarsest_level (frames with a measured velocity start at 80x60); normal equations summed
 #    in two passes (a different summation order); free-space share on every 2nd pixel of 160x120
+# 7: keyframe ORB features made at the first relocalisation that needs them, from the grey image
+#    and millimetre depth (relocalisation.lazy_features)
 
 
 @dataclass(frozen=True)
@@ -225,7 +227,8 @@ class Keyframe:
     closure on, every keyframe's full pyramid (its ICP verification and information matrices use
     them, after the last frame); with relocalisation only, the full pyramid of the current keyframe
     and of the ``relocalisation.full_keyframes`` most recently made or used ones, and for older
-    verified keyframes their features and a compact pyramid (``compact_pyramid``: the finest level
+    verified keyframes their features (or, until a relocalisation needs them, the grey image and depth
+    to make them from: ``relocalisation.lazy_features``) and a compact pyramid (``compact_pyramid``: the finest level
     dropped), at most ``relocalisation.max_keyframes`` of them when that is > 0. Unverified
     keyframes (anchored on a lost frame) are never relocalisation targets and keep nothing once
     they are not current."""
@@ -236,7 +239,13 @@ class Keyframe:
     verified: bool
     pyramid: Optional[FramePyramid] = None
     features: Optional[Features] = None
+    image: Optional[reloc.KeyframeImage] = None  # its features, not made yet (relocalisation.lazy_features)
     last_used: int = -1  # frame index of its creation or last relocalisation (LRU of full pyramids)
+
+    @property
+    def target(self) -> bool:
+        """Whether relocalisation may try it: it has features, or the image to make them from."""
+        return self.features is not None or self.image is not None
 
 
 def compact_pyramid(pyr: FramePyramid) -> FramePyramid:
@@ -470,9 +479,11 @@ class ICPTracker:
         kf = Keyframe(self.frame_index, pose, parent, verified, last_used=self.frame_index)
         if self._keep:
             kf.pyramid = frame.with_finest_normals() if self.params.loop_closure.enabled else frame
-            if self.params.relocalisation.enabled and color is not None and verified:
-                kf.features = reloc.keyframe_features(color, depth, self.camera, self.params.relocalisation,
-                                                      self.params.depth_min_m, self.params.depth_max_m)
+            rp = self.params.relocalisation
+            if rp.enabled and color is not None and verified:
+                kf.image = reloc.KeyframeImage.of(color, depth)
+                if not rp.lazy_features:
+                    self._features(kf)
         self.keyframes.append(kf)
         self.anchor = len(self.keyframes) - 1
         self._trim_keyframes()
@@ -484,17 +495,17 @@ class ICPTracker:
             return
         old = [k for k in range(len(self.keyframes)) if k != self.anchor and self.keyframes[k].pyramid is not None]
         for k in old:
-            if self.keyframes[k].features is None:  # never a relocalisation target
+            if not self.keyframes[k].target:  # never a relocalisation target
                 self.keyframes[k].pyramid = None
-        old = [k for k in old if self.keyframes[k].features is not None]
+        old = [k for k in old if self.keyframes[k].target]
         old.sort(key=lambda k: -self.keyframes[k].last_used)
         for k in old[max(rp.full_keyframes, 0):]:
             self.keyframes[k].pyramid = compact_pyramid(self.keyframes[k].pyramid)
         if rp.max_keyframes > 0:
-            kept = [k for k, kf in enumerate(self.keyframes) if kf.features is not None]
+            kept = [k for k, kf in enumerate(self.keyframes) if kf.target]
             while len(kept) > rp.max_keyframes:
                 drop = self._most_redundant([k for k in kept if k != self.anchor], kept)
-                self.keyframes[drop].features = self.keyframes[drop].pyramid = None
+                self.keyframes[drop].features = self.keyframes[drop].pyramid = self.keyframes[drop].image = None
                 kept.remove(drop)
 
     def _most_redundant(self, candidates: list[int], kept: list[int]) -> int:
@@ -514,6 +525,14 @@ class ICPTracker:
                     best, drop = dist, older
         return drop
 
+    def _features(self, kf: Keyframe) -> Features:
+        """The keyframe's ORB features, made from its kept image on first need."""
+        if kf.features is None:
+            kf.features = kf.image.features(self.camera, self.params.relocalisation, self.params.depth_min_m,
+                                            self.params.depth_max_m)
+            kf.image = None
+        return kf.features
+
     def _relocalise(self, frame: FramePyramid, color: Optional[np.ndarray]) -> Optional[tuple[np.ndarray, int, str]]:
         """(pose, keyframe index, note) of a lost frame by ORB + PnP against the verified keyframes,
         refined by ICP against the best one; None when no keyframe gives a pose that PnP and ICP
@@ -521,11 +540,11 @@ class ICPTracker:
         rp = self.params.relocalisation
         if color is None:
             return None
-        cands = [(k, kf) for k, kf in enumerate(self.keyframes) if kf.features is not None and kf.pyramid is not None]
+        cands = [(k, kf) for k, kf in enumerate(self.keyframes) if kf.target and kf.pyramid is not None]
         if not cands:
             return None
         query = reloc.frame_features(color, rp)
-        ranked = reloc.rank_keyframes(query, [kf.features for _, kf in cands], rp)
+        ranked = reloc.rank_keyframes(query, [self._features(kf) for _, kf in cands], rp)
         for c, matches in ranked:
             k, kf = cands[c]
             T_q_k, inliers, _ = reloc.absolute_pose(query, kf.features, matches, self.camera, rp)

@@ -23,7 +23,7 @@ VERSION = "1"
 
 @dataclass(frozen=True)
 class RelocalisationParams:
-    enabled: bool = True  # try it on lost frames (costs ORB on each keyframe: ~2-4 ms per keyframe)
+    enabled: bool = True  # try it on lost frames (costs ORB on each keyframe, ~4 ms, when first needed)
     num_features: int = 600  # ORB keypoints per image
     ratio: float = 0.8  # Lowe's ratio test of the nearest / second-nearest descriptor distance
     min_matches: int = 25  # a keyframe needs this many ratio-test matches to be tried
@@ -39,6 +39,11 @@ class RelocalisationParams:
     # against which relocalisation's ICP check runs.
     full_keyframes: int = 2
     max_keyframes: int = 0  # relocalisation targets kept at most (0: all); over it the most redundant goes
+    # A keyframe's ORB features are made at the first relocalisation that needs them, from the grey
+    # image and millimetre depth it keeps until then (0.9 MB at 640x480), not when it is made: most
+    # sequences never lose a frame, and ORB was the largest cost of a keyframe (~4 ms, 0.15-0.8 ms
+    # per frame over a sequence; DESIGN.md "Lazy keyframe features"). False: made with the keyframe.
+    lazy_features: bool = True
 
 
 @dataclass
@@ -57,19 +62,40 @@ def _gray(color: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
 
 
-def _orb(color: np.ndarray, params: RelocalisationParams):
+def _orb(gray: np.ndarray, params: RelocalisationParams):
     import cv2
 
     orb = cv2.ORB_create(nfeatures=int(params.num_features))
-    kps, desc = orb.detectAndCompute(_gray(color), None)
+    kps, desc = orb.detectAndCompute(gray, None)
     if desc is None:
         return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
     return np.array([k.pt for k in kps], dtype=np.float64), desc
 
 
 def frame_features(color: np.ndarray, params: RelocalisationParams = RelocalisationParams()) -> Features:
-    uv, desc = _orb(color, params)
+    uv, desc = _orb(_gray(color), params)
     return Features(uv, desc)
+
+
+@dataclass
+class KeyframeImage:
+    """What a keyframe keeps to make its features later (``lazy_features``): the grey image and
+    the depth in millimetres (uint16; 0 = none), rounded to 0.5 mm at most."""
+
+    gray: np.ndarray
+    depth_mm: np.ndarray
+
+    @classmethod
+    def of(cls, color: np.ndarray, depth: np.ndarray) -> "KeyframeImage":
+        from tasks.tsdf_mesh import depth_to_mm  # one compiled pass (the numpy form took ~3 ms)
+
+        mm = np.empty(depth.shape, np.uint16)
+        depth_to_mm(np.asarray(depth, dtype=np.float32), mm)
+        return cls(_gray(color), mm)
+
+    def features(self, camera: PinholeCamera, params: RelocalisationParams, depth_min_m: float, depth_max_m: float) -> Features:
+        depth = self.depth_mm.astype(np.float32) / np.float32(1000.0)
+        return _keyframe_features(self.gray, depth, camera, params, depth_min_m, depth_max_m)
 
 
 def keyframe_features(
@@ -79,7 +105,14 @@ def keyframe_features(
     """Features of a keyframe with their 3D points; keypoints without depth, or on a depth edge
     (the 3x3 neighbourhood spreads more than ``max_rel_spread`` of z: the point would be a guess
     between two surfaces), are dropped."""
-    uv, desc = _orb(color, params)
+    return _keyframe_features(_gray(color), depth, camera, params, depth_min_m, depth_max_m, max_rel_spread)
+
+
+def _keyframe_features(
+    gray: np.ndarray, depth: np.ndarray, camera: PinholeCamera, params: RelocalisationParams,
+    depth_min_m: float = 0.1, depth_max_m: float = 5.0, max_rel_spread: float = 0.03,
+) -> Features:
+    uv, desc = _orb(gray, params)
     if len(uv) == 0:
         return Features(uv, desc, np.zeros((0, 3)))
     # ORB's keypoint coordinates put pixel centres at integers, as semrecon does.

@@ -114,5 +114,28 @@ def test_keyframe_cap(scene):
     for c, d in frames:
         tracker.track(c, d)
     assert len(tracker.keyframes) > 2
-    assert sum(kf.features is not None for kf in tracker.keyframes) == 2
-    assert tracker.keyframes[tracker.anchor].features is not None  # the current one stays
+    assert sum(kf.target for kf in tracker.keyframes) == 2
+    assert tracker.keyframes[tracker.anchor].target  # the current one stays
+
+
+def test_keyframe_features_are_made_only_when_a_relocalisation_needs_them(scene):
+    gt = path()
+    keep = np.r_[0:15, 30:45]
+    frames = [render(scene, T) for T in gt[keep]]
+    tracker = ICPTracker(CAM, ICPParams())
+    for c, d in frames[:15]:
+        tracker.track(c, d)
+    assert len(tracker.keyframes) >= 2
+    assert all(kf.features is None and kf.image is not None for kf in tracker.keyframes)  # no ORB yet
+    pose, lost, _, why = tracker.track(*frames[15])  # 30 cm jump: relocalised
+    assert why.startswith("relocalised") and not lost
+    made = [kf for kf in tracker.keyframes[:-1] if kf.features is not None]
+    assert made and all(kf.image is None for kf in made)  # made once, the image let go
+    # the same relocalisation as with features made at each keyframe (0.5 mm depth rounding aside)
+    eager = ICPTracker(CAM, ICPParams(relocalisation={"lazy_features": False}))
+    for c, d in frames[:15]:
+        eager.track(c, d)
+    assert all(kf.features is not None for kf in eager.keyframes)
+    pose_eager, lost_eager, _, why_eager = eager.track(*frames[15])
+    assert why_eager.startswith("relocalised") and not lost_eager
+    assert np.linalg.norm(pose[:3, 3] - pose_eager[:3, 3]) < 1e-3
