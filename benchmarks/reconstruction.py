@@ -58,7 +58,7 @@ def main() -> None:
                  "tracker.icp.loop_closure.enabled=true"], args.store)
         rows.append(("livingroom1 (211 real frames)", "+ loop closure", m))
     print(f"{'scene':<30} {'setting':<28} {'ATE cm':>7} {'vsRef cm':>8} {'acc cm':>7} {'acc/vox':>7} "
-          f"{'compl cm':>8} {'F@5cm':>6} {'lost':>4} {'trk fps':>7} {'tsdf fps':>8}")  # fmt: skip
+          f"{'compl cm':>8} {'F@5cm':>6} {'lost':>4} {'trk fps':>7} {'tsdf fps':>8} {'both fps':>8}")  # fmt: skip
     for scene, name, m in rows:
         acc = m.get("recon_accuracy_m")
         print(
@@ -66,9 +66,11 @@ def main() -> None:
             f"{fmt(acc, 100):>7} {fmt(acc / 0.02 if acc is not None else None):>7} "
             f"{fmt(m.get('recon_completeness_m'), 100):>8} {fmt(m.get('recon_fscore'), 1, 3):>6} "
             f"{m['tracking_lost_frames']:>4} {fmt(None if 'GT poses' in name else m['fps']['tracking'], 1, 1):>7} "
-            f"{fmt(m['fps']['tsdf'], 1, 1):>8}"
+            f"{fmt(m['fps']['tsdf'], 1, 1):>8} {fmt(None if 'GT poses' in name else m['fps'].get('tracking_and_tsdf'), 1, 1):>8}"
         )
-    print(f"cpu cores: {os.cpu_count()}; fps are per step on this machine, measured when the step was computed")
+    print(f"cpu cores: {os.cpu_count()}; fps are per step on this machine, measured when the step was computed: "
+          "trk = the tracker (with the TSDF fused beside it where runner.live_mapping ran), tsdf = the integration, "
+          "both = tracking and fusion from the first frame to the mesh")
 
 
 if __name__ == "__main__":

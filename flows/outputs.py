@@ -77,6 +77,19 @@ def provenance(cfg) -> dict[str, Any]:
     }
 
 
+def _fps(po, ts) -> dict:
+    """Frames per second of the tracker, of the TSDF integration, and of the two together from the
+    first tracked frame to the mesh: the live mapping's end to end (``runner.live_mapping``), or
+    the two steps' times added when the fusion ran after tracking. None where a step was not timed
+    as such (ground-truth poses)."""
+    pt, tt = po.attrs["timings"], ts.attrs["timings"]
+    both = pt.get("live_mapping_fps")
+    if both is None and pt.get("fps") and tt.get("compute_seconds"):
+        seconds = pt.get("compute_seconds", 0.0) + tt["compute_seconds"]
+        both = ts.attrs["num_integrated"] / seconds if seconds > 0 else None
+    return {"tracking": pt.get("fps"), "tsdf": tt.get("fps"), "tracking_and_tsdf": both}
+
+
 def write_run_outputs(
     ctx: SceneContext, refs: Mapping[str, ArtifactRef], outcomes: Mapping[str, StepOutcome], output_dir: str, started: float
 ) -> dict[str, Any]:
@@ -113,7 +126,7 @@ def write_run_outputs(
         **(dict(store.open(refs["labels"]).attrs["metrics"]) if "labels" in refs else {}),
         **(dict(store.open(refs["net_score"]).attrs["metrics"]) if "net_score" in refs else {"network_steps": _network_not_run(ctx.cfg)}),
         "timings_s": {k: round(o.seconds, 3) for k, o in outcomes.items()},
-        "fps": {"tracking": po.attrs["timings"].get("fps"), "tsdf": ts.attrs["timings"].get("fps")},
+        "fps": _fps(po, ts),
         "steps": {
             k: {"cached": o.cached, "key": o.ref.key, "uri": o.ref.uri, "compute_seconds": store.open(o.ref).attrs["timings"].get("compute_seconds")}
             for k, o in outcomes.items()

@@ -51,7 +51,8 @@ def test_metrics_json_holds_the_documented_keys(small_cfg, tmp_path):
                 "timings_s", "fps", "provenance"):  # fmt: skip
         assert key in on_disk, key
     assert on_disk["num_frames"] == 16
-    assert set(on_disk["fps"]) == {"tracking", "tsdf"}
+    assert set(on_disk["fps"]) == {"tracking", "tsdf", "tracking_and_tsdf"}
+    assert 0 < on_disk["fps"]["tracking_and_tsdf"] < on_disk["fps"]["tracking"]
     assert on_disk["provenance"]["config"]["tsdf"]["voxel_size"] == 0.02
     assert on_disk["provenance"]["packages"]["open3d-cpu"] == "0.19.0"
     assert m["ate_rmse_m"] < 0.05  # a short, smooth synthetic path

@@ -30,7 +30,8 @@ template: |
     network    the 2D-3D network's inference (network.checkpoint=<file>; masks, num_views)
     scoring    ATE/RPE and reconstruction accuracy/completeness/F-score settings
     paths      store (artifact root) and outputs (run folders)
-    runner     orchestrator (prefect | none), progress (bars in the driver, log lines from workers: runner.frame_progress, runner.progress_log_s)
+    runner     orchestrator (prefect | none), progress (bars in the driver, log lines from workers: runner.frame_progress, runner.progress_log_s),
+               live_mapping (TSDF fused while tracking: auto | process | thread | off)
     experiment named deltas of the defaults (e.g. experiment=exact)
     sweep      declared sweeps, run with -m (e.g. -m +sweep=voxel_size)
 
