@@ -13,7 +13,7 @@ settings, one numba thread) reads the frames through its reader thread (``tasks.
 ``--prefetch`` frames ahead) and hands each tracked frame to ``tasks.live_fusion.LiveFusion``:
 
 1. ``process``: the fusion in a child process fed the decoded frames through ``--slots``
-   shared-memory slots (no GIL in common; the child's start-up, ~3 s importing Open3D, is timed);
+   shared-memory slots (no GIL in common; the child's start-up, importing Open3D, is timed);
 2. ``thread``: the fusion in a thread of this process (the numba kernels and Open3D's integration
    release the GIL; ``compute_unique_block_coordinates`` and the Python between them do not);
 3. ``after``: tracking, then ``tasks.tsdf_mesh.fuse_tsdf`` reading the frames again (``off``).

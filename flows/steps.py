@@ -9,6 +9,7 @@ same way when they land; they are not declared before they are real.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -321,7 +322,7 @@ def live_mapping_mode(ctx: SceneContext, num_frames: int, params: Any) -> str | 
     """How the TSDF is fused while this pose step tracks (``runner.live_mapping``): "process",
     "thread" or None (the tsdf step fuses after tracking, reading the frames again). ``auto``: a
     child process for sequences of ``runner.live_mapping_process_min_frames`` or more where this
-    process may start one, else a thread. A child costs ~3 s to start (importing Open3D), a thread
+    process may start one, else a thread. A child first imports Open3D (2.7 s), a thread
     shares the GIL: on the 150-frame demo a thread ran tracking + fusion at 31.8 fps, a child at
     23.4 fps, one after the other 19.7 fps (DESIGN.md "Live mapping")."""
     from tasks import live_fusion
@@ -344,18 +345,10 @@ def live_mapping_mode(ctx: SceneContext, num_frames: int, params: Any) -> str | 
     return mode
 
 
-class _NoLiveFusion:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc) -> None:
-        return None
-
-
 def live_fusion(ctx: SceneContext, fr: zarr.Group, num_frames: int, mode: str | None):
     """The fusion beside the tracker (a context manager; None inside when ``mode`` is None)."""
     if mode is None:
-        return _NoLiveFusion()
+        return contextlib.nullcontext()
     from tasks import live_fusion as lf
 
     params = tsdf_task.TSDFParams(**OmegaConf.to_container(ctx.cfg.tsdf))

@@ -10,8 +10,8 @@ Two layouts (DESIGN.md "Mapping threads" has the measurements):
 
 * ``process``: the volume lives in a child process (its own GIL) that reads the frames the parent
   already decoded from ``slots`` shared-memory buffers (colour uint8 HxWx3, then depth float32
-  HxW); only (slot, frame, pose) cross a queue. ``benchmarks/mapping.py --shm`` measured 55.6 fps
-  end to end for 1000 frames at 2 cm against 26.7 fps for the threaded layout.
+  HxW); only (slot, frame, pose) cross a queue. ``benchmarks/mapping.py`` measured 43.1 fps end to
+  end for 1000 frames at 2 cm against 28.5 fps for the threaded layout (README).
 * ``thread``: the volume in a thread of this process (the numba kernels and Open3D release the GIL,
   the Python between them does not). The fallback where a process may not start children (a
   daemonic worker, e.g. a Dask worker process).

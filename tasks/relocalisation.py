@@ -23,7 +23,7 @@ VERSION = "1"
 
 @dataclass(frozen=True)
 class RelocalisationParams:
-    enabled: bool = True  # try it on lost frames (costs ORB on each keyframe, ~4 ms, when first needed)
+    enabled: bool = True  # try it on lost frames (costs ORB on each keyframe, when first needed)
     num_features: int = 600  # ORB keypoints per image
     ratio: float = 0.8  # Lowe's ratio test of the nearest / second-nearest descriptor distance
     min_matches: int = 25  # a keyframe needs this many ratio-test matches to be tried
@@ -41,8 +41,8 @@ class RelocalisationParams:
     max_keyframes: int = 0  # relocalisation targets kept at most (0: all); over it the most redundant goes
     # A keyframe's ORB features are made at the first relocalisation that needs them, from the grey
     # image and millimetre depth it keeps until then (0.9 MB at 640x480), not when it is made: most
-    # sequences never lose a frame, and ORB was the largest cost of a keyframe (~4 ms, 0.15-0.8 ms
-    # per frame over a sequence; DESIGN.md "Lazy keyframe features"). False: made with the keyframe.
+    # sequences never lose a frame (benchmarks/tracking.py, v6 variant: 0.32-0.51 ms more per frame
+    # in 3 of 4 sequences; DESIGN.md "Lazy keyframe features"). False: made with the keyframe.
     lazy_features: bool = True
 
 
@@ -87,7 +87,7 @@ class KeyframeImage:
 
     @classmethod
     def of(cls, color: np.ndarray, depth: np.ndarray) -> "KeyframeImage":
-        from tasks.tsdf_mesh import depth_to_mm  # one compiled pass (the numpy form took ~3 ms)
+        from tasks.tsdf_mesh import depth_to_mm  # one compiled pass
 
         mm = np.empty(depth.shape, np.uint16)
         depth_to_mm(np.asarray(depth, dtype=np.float32), mm)

@@ -1,8 +1,8 @@
 """TSDF mesh step: incremental TSDF fusion on the CPU (Open3D ``VoxelBlockGrid``) + marching cubes.
 
 Frames are fused one at a time with their final poses (camera-to-world), so memory is bounded by
-the hash map, not the sequence length; ``TSDFVolume`` is the incremental form (a mapping thread
-beside the tracker: ``benchmarks/mapping.py``), ``fuse_tsdf`` the step function. ``block_count`` is only the initial hash-map size: the CPU
+the hash map, not the sequence length; ``TSDFVolume`` is the incremental form (fused beside the
+tracker by ``tasks.live_fusion``), ``fuse_tsdf`` the step function after tracking. ``block_count`` is only the initial hash-map size: the CPU
 map grows by itself, and DESIGN.md measured that a large pre-allocation costs memory (20000 blocks
 at 1 cm: 1.9 GB RSS) for the same mesh as 400-2000 blocks.
 """
@@ -119,45 +119,13 @@ class TSDFVolume:
 def depth_to_mm(depth: np.ndarray, out: np.ndarray) -> None:
     """``out`` (uint16) = depth (float32 metres) in millimetres, rounded half to even, clipped to
     [0, 65535]; NaN and negative depth become 0 (no measurement). One compiled pass that releases
-    the GIL (the numpy form of the same took four passes and 0.33 ms per 640x480 frame; a thread
-    beside the tracker, ``runner.live_mapping=thread``, gets the GIL back sooner)."""
+    the GIL, where the numpy form took four passes (a thread beside the tracker,
+    ``runner.live_mapping=thread``, gets the GIL back sooner); bit-identical to it (test)."""
     if depth.shape != out.shape:
         raise ValueError(f"tsdf: depth image is {depth.shape[1]}x{depth.shape[0]}, the camera {out.shape[1]}x{out.shape[0]}")
-    _depth_to_mm(depth, out)
+    from tasks.depth_kernels import depth_to_mm as kernel
 
-
-def _depth_to_mm_kernel():
-    from numba import njit
-
-    @njit(cache=True, nogil=True)
-    def kernel(depth, out):
-        h, w = depth.shape
-        for y in range(h):
-            for x in range(w):
-                v = depth[y, x] * np.float32(1000.0)
-                if not (v > 0):  # NaN too
-                    out[y, x] = 0
-                elif v >= np.float32(65535.0):
-                    out[y, x] = 65535
-                else:
-                    out[y, x] = np.uint16(np.rint(v))
-
-    return kernel
-
-
-class _Lazy:
-    """The kernel, compiled (or loaded from numba's cache) at its first call, not at import."""
-
-    def __init__(self, build):
-        self.build, self.fn = build, None
-
-    def __call__(self, *args):
-        if self.fn is None:
-            self.fn = self.build()
-        return self.fn(*args)
-
-
-_depth_to_mm = _Lazy(_depth_to_mm_kernel)
+    kernel(depth, out)
 
 
 def fuse_tsdf(
