@@ -35,6 +35,7 @@ from tasks.nn.scene_inputs import (IGNORE_INDEX, NUM_TRAIN_CLASSES, VoxelInput, 
                                    select_views, train_ids_to_nyu40)
 from tasks.nn.sp_block import SemanticReconNet, SurfacePoints, Views
 from tasks.nn.sparse import SparseTensor
+from tasks.nn.training_state import Progress, atomic_save, load_training_state, training_state
 
 VERSION = "1"
 STATE_FILE = "last.pt"
@@ -374,56 +375,15 @@ def _score(conf: np.ndarray) -> tuple[float, float]:
     return semantic_metrics.miou(conf), semantic_metrics.macc(conf)
 
 
-# -- checkpoints ----------------------------------------------------------------------------------
-def atomic_save(obj, path: str) -> None:
-    """``torch.save`` to a temporary file in the same folder, then rename: a reader (or a resumed
-    run) sees the previous complete file or the new one, never a torn one."""
-    tmp = f"{path}.partial-{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
+# -- checkpoints ---------------------------------------------------------------------------------
 def _config_dict(config: NetworkConfig) -> dict:
     return without_later_defaults(dataclasses.asdict(config))
-
-
-@dataclass
-class _Progress:
-    """Where the run is: everything a resumed run needs besides the model and optimizer."""
-
-    epoch: int = 0  # 0-based epoch in progress
-    step: int = 0  # iterations done in this epoch
-    order: list = field(default_factory=list)  # this epoch's batches of scene indices
-    loss_sum: float = 0.0
-    loss_count: int = 0
-    confusion: np.ndarray = field(
-        default_factory=lambda: np.zeros((NUM_TRAIN_CLASSES, NUM_TRAIN_CLASSES + 1), np.int64))
-    seconds: float = 0.0  # this epoch's wall time before the checkpoint
-    rows: list = field(default_factory=list)  # finished epochs' METRIC_COLUMNS
-
-
-def _state(model, optimizer, gen, progress: _Progress, identity: dict) -> dict:
-    return {"version": VERSION, "identity": identity, "model": model.state_dict(),
-            "optimizer": optimizer.state_dict(), "generator": gen.get_state(),
-            "torch_rng": torch.get_rng_state(), "progress": dataclasses.asdict(progress)}
 
 
 def _identity(config: NetworkConfig, params: TrainParams, train: Sequence[SceneSample],
               val: Sequence[SceneSample]) -> dict:
     return {"network": _config_dict(config), "params": params.identity(),
             "train_scenes": [s.name for s in train], "val_scenes": [s.name for s in val]}
-
-
-def _load_state(path: str, identity: dict, model, optimizer, gen) -> _Progress:
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if state.get("version") != VERSION or state["identity"] != identity:
-        raise ValueError(f"{path} was written by a different training run (network, scenes or "
-                         "hyper-parameters differ); use another checkpoint folder or resume=false")
-    model.load_state_dict(state["model"])
-    optimizer.load_state_dict(state["optimizer"])
-    gen.set_state(state["generator"])
-    torch.set_rng_state(state["torch_rng"])
-    return _Progress(**state["progress"])
 
 
 def _write_metrics(rows: list, out_dir: str):
@@ -462,9 +422,9 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
                                     weight_decay=params.weight_decay)
         gen = torch.Generator().manual_seed(params.seed)
         identity = _identity(config, params, train_scenes, val_scenes)
-        progress, resumed_from = _Progress(), None
+        progress, resumed_from = Progress(), None
         if resume and os.path.exists(state_path):
-            progress = _load_state(state_path, identity, model, optimizer, gen)
+            progress = load_training_state(state_path, VERSION, identity, model, optimizer, gen)
             resumed_from = (progress.epoch, progress.step)
         n, b = len(train_scenes), max(1, params.batch_scenes)
         model.train()
@@ -505,7 +465,7 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
                 if (params.checkpoint_every and not epoch_done
                         and progress.step % params.checkpoint_every == 0):
                     progress.seconds = time.perf_counter() - t0
-                    atomic_save(_state(model, optimizer, gen, progress, identity), state_path)
+                    atomic_save(training_state(model, optimizer, gen, progress, VERSION, identity), state_path)
                 if on_iteration is not None:
                     on_iteration(progress.epoch, progress.step, value)
             bar.close()
@@ -518,8 +478,8 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
                 "train_miou": train_miou, "train_macc": train_macc,
                 "val_miou": val_miou, "val_macc": val_macc,
                 "seconds": round(time.perf_counter() - t0, 3)})
-            progress = _Progress(epoch=progress.epoch + 1, rows=progress.rows)
-            atomic_save(_state(model, optimizer, gen, progress, identity), state_path)
+            progress = Progress(epoch=progress.epoch + 1, rows=progress.rows)
+            atomic_save(training_state(model, optimizer, gen, progress, VERSION, identity), state_path)
             _write_metrics(progress.rows, out_dir)
         table = _write_metrics(progress.rows, out_dir)
     finally:

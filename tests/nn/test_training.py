@@ -230,3 +230,41 @@ def test_a_poly_schedule_run_with_the_fine_route_resumes_bit_for_bit(scenes, tmp
         assert torch.equal(v, resumed.model.state_dict()[k]), k
     with pytest.raises(ValueError, match="different training run"):  # tied to its epoch count
         train(net, scenes[:2], [], replace(params, epochs=3), str(tmp_path / "whole"))
+
+
+class _Payload:
+    """A pickle that creates a file when unpickled: what a planted last.pt could do."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import pathlib
+
+        return pathlib.Path.touch, (pathlib.Path(self.marker),)
+
+
+def test_a_planted_last_pt_is_refused_and_its_code_never_runs(scenes, tmp_path):
+    from tasks.nn.training import STATE_FILE
+
+    marker = tmp_path / "pwned"
+    torch.save({"version": "1", "identity": _Payload(marker)}, tmp_path / "payload.pt")
+    torch.load(tmp_path / "payload.pt", weights_only=False)  # a full unpickler runs it ...
+    assert marker.exists()
+    marker.unlink()
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / STATE_FILE).write_bytes((tmp_path / "payload.pt").read_bytes())
+    params = TrainParams(epochs=1, num_views=2, progress=False)
+    with pytest.raises(ValueError, match=r"last\.pt: refusing to load .*resume=false"):
+        train(TINY, scenes[:1], [], params, str(out), resume=True)
+    assert not marker.exists()  # ... the resume path does not
+
+
+def test_last_pt_holds_only_what_weights_only_loads(scenes, tmp_path):
+    from tasks.nn.training import STATE_FILE
+
+    params = TrainParams(epochs=1, num_views=2, checkpoint_every=1, progress=False)
+    train(TINY, scenes[:1], [], params, str(tmp_path))
+    state = torch.load(tmp_path / STATE_FILE, weights_only=True)
+    assert set(state) >= {"model", "optimizer", "generator", "torch_rng", "run"}
