@@ -29,8 +29,17 @@ def test_the_tracker_follows_a_synthetic_hand_held_path(seq):
     np.testing.assert_allclose(res.poses[0], np.eye(4))  # the first frame defines the world
 
 
-def test_the_tracker_gives_the_same_poses_with_ground_truth_removed(seq):
-    np.testing.assert_array_equal(_track(seq).poses, _track(seq.without_ground_truth()).poses)
+def test_the_tracker_sees_the_same_frames_and_gives_the_same_poses_with_ground_truth_removed(seq):
+    """The tracker reads only colour and depth. Removing the ground truth leaves those bit for bit,
+    and the poses equal within 1e-5 m: Open3D's odometry is multi-threaded, so two runs on the
+    same frames are not bit-reproducible on a loaded machine (its reductions change order)."""
+    bare = seq.without_ground_truth()
+    for i in range(len(seq)):
+        a, b = seq[i], bare[i]
+        assert b.pose is None and b.labels is None
+        np.testing.assert_array_equal(a.color, b.color)
+        np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_allclose(_track(bare).poses, _track(seq).poses, rtol=0, atol=1e-5)
 
 
 def test_invalid_frames_get_no_pose_and_a_blank_frame_is_flagged_lost(seq):
