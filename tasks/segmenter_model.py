@@ -1,19 +1,28 @@
-"""The ``model`` segmenter: a YOLOv8-seg / YOLO11-seg ONNX export run on the CPU by onnxruntime.
+"""The ``model`` segmenter: a YOLO instance-segmentation ONNX export run on the CPU by onnxruntime.
 
 Why this format: torchvision (Mask R-CNN) does not install beside torch 2.13 here, while an ONNX
-graph needs only onnxruntime. The Ultralytics instance-segmentation export
-(``yolo export model=yolo11n-seg.pt format=onnx``, also YOLOv8-seg) is the most widely published
-one, a single fixed-size graph with no custom operators, so any of its checkpoints (n/s/m/l/x,
-COCO-trained or fine-tuned with another class list and a matching class map) loads here.
+graph needs only onnxruntime. The YOLO instance-segmentation exports are the most widely
+published ones, single fixed-size graphs with no custom operators, so any of their checkpoints
+(COCO-trained or fine-tuned with another class list and a matching class map) loads here.
 Weights are read only from the path the user gives (``segmenter.path``); nothing is downloaded.
+How to make each export: docs/segmenter_exports.md.
 
-The export's contract (Ultralytics ``Segment`` head, ``nm`` = 32 mask coefficients):
+The exports' contract (``nm`` = 32 mask coefficients, ``nc`` classes, ``A`` anchors):
 
 * input ``images`` (1, 3, S_h, S_w) float32 RGB in [0, 1], the frame letterboxed: scaled by
   r = min(S_h / H, S_w / W) (bilinear), centred, padded with grey 114;
-* ``output0`` (1, 4 + nc + nm, A): per anchor the box (cx, cy, w, h) in input pixels, nc class
-  scores (already sigmoid), nm mask coefficients;
-* ``output1`` (1, nm, m_h, m_w): mask prototypes (m = S / 4).
+* the 3-D output, in one of two layouts (:data:`LAYOUTS`), found from the output shapes or set
+  with ``segmenter.layout``:
+
+  - ``v8`` (YOLOv8-seg / YOLO11-seg, ``yolo export model=yolo11n-seg.pt format=onnx``):
+    (1, 4 + nc + nm, A), per anchor the box (cx, cy, w, h) in input pixels, nc class scores
+    (already sigmoid), nm mask coefficients;
+  - ``v5`` (YOLOv5-seg / YOLOv7-seg, ``python export.py --weights yolov5s-seg.pt --include onnx``):
+    (1, A, 5 + nc + nm), per anchor the box (cx, cy, w, h) in input pixels, the objectness, nc class
+    probabilities, nm mask coefficients; a class's score is objectness x class probability
+    (YOLOv5's ``non_max_suppression``);
+
+* the 4-D output (1, nm, m_h, m_w): mask prototypes (m = S / 4).
 
 Decoding, as Ultralytics' predictor does: a detection's score is its best class score; scores
 <= ``score_threshold`` are dropped; class-aware greedy NMS at ``iou_threshold`` (Ultralytics'
@@ -21,7 +30,10 @@ default 0.7), at most ``max_detections`` kept by decreasing score; mask = sigmoi
 prototypes), resampled bilinearly straight from prototype resolution onto the frame's pixels
 through the letterbox (one resampling instead of Ultralytics' two: the same map up to
 interpolation), cropped to the box (pixel columns x1 <= c < x2, Ultralytics' ``crop_mask``) and
-thresholded at ``mask_threshold``. Overlaps go to the higher score. The model's class index is
+thresholded at ``mask_threshold``. YOLOv5's own NMS also multiplies the mask coefficients by the
+objectness; that scales the logit and keeps its sign, so at mask_threshold 0.5 the masks are the
+same, and here both layouts read the coefficients as they are (one network exported in both
+layouts decodes to the same result). Overlaps go to the higher score. The model's class index is
 mapped to NYU40 by a CSV (``tasks/data/coco_to_nyu40.csv`` by default, see its ``why`` column);
 detections of classes mapped to 0 still occlude what lies behind them, then their pixels are
 unlabelled. Detection ids 1..K follow decreasing score; a detection's probability is its score,
@@ -46,6 +58,11 @@ VERSION = "1"
 DEFAULT_CLASS_MAP = Path(__file__).resolve().parent / "data" / "coco_to_nyu40.csv"
 LETTERBOX_GREY = 114
 NMS_CLASS_OFFSET = 7680.0  # Ultralytics' max_wh: shifts each class's boxes apart for class-aware NMS
+LAYOUTS = {  # the 3-D output's layouts read, by name
+    "v8": "(1, 4+nc+nm, A) (YOLOv8-seg / YOLO11-seg: box cx,cy,w,h, nc class scores, nm coefficients)",
+    "v5": "(1, A, 5+nc+nm) (YOLOv5-seg / YOLOv7-seg: box cx,cy,w,h, objectness, nc class scores, nm coefficients)",
+}
+LAYOUT_CHOICES = ("auto", *LAYOUTS)
 
 
 @dataclass(frozen=True)
@@ -58,6 +75,11 @@ class ModelParams:
     input_size: Optional[int | Sequence[int]] = 640  # S or (S_h, S_w); None = the model's static size
     max_detections: int = 100
     threads: int = 1  # onnxruntime intra-op threads (the machine's cores are shared)
+    layout: str = "auto"  # "v8" | "v5" | "auto" = found from the output shapes (LAYOUTS)
+
+    def __post_init__(self):
+        if self.layout not in LAYOUT_CHOICES:
+            raise ValueError(f"segmenter.layout={self.layout!r}: expected one of {', '.join(LAYOUT_CHOICES)}")
 
 
 @dataclass(frozen=True)
@@ -108,6 +130,48 @@ def read_class_map(path=None) -> np.ndarray:
     return np.array([pairs[i] for i in range(n)], np.int64)
 
 
+def _layouts_read(nc, nm) -> str:
+    return "; ".join(f"{k} {v}" for k, v in LAYOUTS.items()) + f", with nm = {nm} from the prototypes (1, nm, m_h, m_w) and nc = {nc} from the class map"
+
+
+def find_layout(output0_shape, output1_shape, nc: int, layout: str = "auto") -> str:
+    """``"v8"`` or ``"v5"``: how to read a YOLO-seg export's 3-D output, from the shapes of its
+    3-D output and 4-D prototypes and the class map's length ``nc``; ``layout`` other than
+    ``"auto"`` is checked against the shapes. Raises ValueError naming the shapes otherwise."""
+    s0, s1 = tuple(output0_shape), tuple(output1_shape)
+    found = f"found output0 {s0} and prototypes {s1}"
+    if layout not in LAYOUT_CHOICES:
+        raise ValueError(f"segmenter.layout={layout!r}: expected one of {', '.join(LAYOUT_CHOICES)}")
+    if len(s0) != 3 or len(s1) != 4 or s0[0] != 1 or s1[0] != 1:
+        raise ValueError(f"not a YOLO-seg output layout: {found}; the layouts read are {_layouts_read(nc, 'nm')}")
+    nm = int(s1[1])
+    fits = {"v8": s0[1] == 4 + nc + nm, "v5": s0[2] == 5 + nc + nm}
+    if layout != "auto":
+        if not fits[layout]:
+            raise ValueError(f"segmenter.layout={layout} reads output0 as {LAYOUTS[layout]} with nc = {nc} (class map) "
+                             f"and nm = {nm} (prototypes), but {found}; the layouts read are {_layouts_read(nc, nm)}")
+        return layout
+    matched = [k for k, ok in fits.items() if ok]
+    if len(matched) == 1:
+        return matched[0]
+    if matched:  # (1, 4+nc+nm, 5+nc+nm): either layout, by its anchor count alone
+        raise ValueError(f"{found}: both layouts fit ({_layouts_read(nc, nm)}); set segmenter.layout=v8 or v5")
+    # Neither fits the class map: say how many classes each reading would imply (a fine-tuned
+    # model with its own class list needs its own class map).
+    implied = [f"as {k} it would have {n} classes" for k, n in (("v8", s0[1] - 4 - nm), ("v5", s0[2] - 5 - nm)) if n >= 1]
+    hint = f" ({', '.join(implied)}: a model with another class list needs segmenter.class_map with that many rows)" if implied else ""
+    raise ValueError(f"unknown YOLO-seg output layout: {found}; the layouts read are {_layouts_read(nc, nm)}{hint}")
+
+
+def detection_rows(output0: np.ndarray, nc: int, layout: str) -> np.ndarray:
+    """(A, 4 + nc + nm) rows [cx, cy, w, h, nc class scores, nm coefficients] of a 3-D output in
+    ``layout``; for ``v5`` a class score is objectness x class probability (YOLOv5's conf)."""
+    if layout == "v8":
+        return output0[0].T
+    p = output0[0]
+    return np.concatenate([p[:, :4], p[:, 5:5 + nc] * p[:, 4:5], p[:, 5 + nc:]], axis=1)
+
+
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
     """Greedy non-maximum suppression of (N, 4) xyxy boxes: kept indices by decreasing score."""
     order = np.argsort(-scores, kind="stable")
@@ -139,17 +203,14 @@ def _resample_matrix(n_out: int, scale: float, offset: float, n_in: int) -> np.n
 
 
 def decode(output0: np.ndarray, output1: np.ndarray, lb: Letterbox, class_map: np.ndarray,
-           params: ModelParams) -> SegmentationResult:
-    """A :class:`SegmentationResult` on the frame from the raw YOLO-seg outputs (see module doc)."""
+           params: ModelParams, layout: Optional[str] = None) -> SegmentationResult:
+    """A :class:`SegmentationResult` on the frame from the raw YOLO-seg outputs (see module doc);
+    ``layout`` (default ``params.layout``) as in :func:`find_layout`."""
     out0, protos = np.asarray(output0, np.float64), np.asarray(output1, np.float64)
-    if out0.ndim != 3 or protos.ndim != 4 or out0.shape[0] != 1 or protos.shape[0] != 1:
-        raise ValueError(f"YOLO-seg outputs must be (1, 4+nc+nm, A) and (1, nm, mh, mw), got {out0.shape}, {protos.shape}")
+    nc = len(class_map)
+    layout = find_layout(out0.shape, protos.shape, nc, layout or params.layout)
     nm, mh, mw = protos.shape[1:]
-    nc = out0.shape[1] - 4 - nm
-    if nc != len(class_map):
-        raise ValueError(f"the model has {nc} classes (output0 {out0.shape}, {nm} mask coefficients) "
-                         f"but the class map {len(class_map)}")
-    pred = out0[0].T  # (A, 4 + nc + nm)
+    pred = detection_rows(out0, nc, layout)  # (A, 4 + nc + nm)
     cls_scores = pred[:, 4:4 + nc]
     cls = cls_scores.argmax(axis=1)
     score = cls_scores[np.arange(len(pred)), cls]
@@ -202,9 +263,9 @@ class ModelSegmenter:
         self.params = params
         path = str(params.path) if params.path else ""
         if path in ("", "???"):
-            raise ValueError("segmenter=model needs segmenter.path=<YOLOv8/11-seg ONNX export>")
+            raise ValueError("segmenter=model needs segmenter.path=<YOLO-seg ONNX export (docs/segmenter_exports.md)>")
         if not os.path.isfile(path):
-            raise FileNotFoundError(f"segmenter.path={path}: no such ONNX file (the model backend takes a YOLOv8/11-seg export)")
+            raise FileNotFoundError(f"segmenter.path={path}: no such ONNX file (the model backend takes a YOLOv8/11-seg or YOLOv5/v7-seg export)")
         self.class_map = read_class_map(params.class_map)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(params.threads)
@@ -215,17 +276,28 @@ class ModelSegmenter:
         except Exception as e:  # onnxruntime raises its own exception types for unreadable graphs
             raise ValueError(f"segmenter.path={path}: not a loadable ONNX model ({type(e).__name__}: {e})") from e
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        nc = len(self.class_map)
         if len(inputs) != 1 or len(outputs) < 2 or len(inputs[0].shape) != 4:
             raise ValueError(f"segmenter.path={path}: expected one (1, 3, S, S) input and two outputs "
-                             f"(YOLO-seg), got inputs {[i.shape for i in inputs]}, outputs {[o.shape for o in outputs]}")
+                             f"(YOLO-seg), found inputs {[i.shape for i in inputs]}, outputs {[o.shape for o in outputs]}; "
+                             f"the layouts read are {_layouts_read(nc, 32)}")
         self.input_name = inputs[0].name
         # output0 (boxes, scores, coefficients) is the 3-D output, output1 (prototypes) the 4-D one
-        by_rank = {len(o.shape): o.name for o in outputs}
+        by_rank = {len(o.shape): o for o in outputs}
         if 3 not in by_rank or 4 not in by_rank:
             raise ValueError(f"segmenter.path={path}: expected a 3-D and a 4-D output (YOLO-seg), "
-                             f"got {[o.shape for o in outputs]}")
-        self.output_names = [by_rank[3], by_rank[4]]
+                             f"found {[o.shape for o in outputs]}; the layouts read are {_layouts_read(nc, 32)}")
+        self.output_names = [by_rank[3].name, by_rank[4].name]
         self.input_h, self.input_w = self._input_size(inputs[0].shape, path)
+        # A static graph's layout is settled (and a wrong one reported) before the first frame;
+        # a graph with symbolic output sizes is read from its first outputs.
+        shapes = (by_rank[3].shape, by_rank[4].shape)
+        self.layout = params.layout
+        if all(isinstance(d, int) for shape in shapes for d in shape):
+            try:
+                self.layout = find_layout(*shapes, nc, params.layout)
+            except ValueError as e:
+                raise ValueError(f"segmenter.path={path}: {e}") from e
 
     def _input_size(self, shape, path: str) -> tuple[int, int]:
         static = tuple(shape[2:]) if all(isinstance(s, int) for s in shape[2:]) else None
@@ -247,7 +319,7 @@ class ModelSegmenter:
                              f"got {rgb.shape} {rgb.dtype}")
         lb = letterbox_geometry(rgb.shape[0], rgb.shape[1], self.input_h, self.input_w)
         out0, out1 = self.session.run(self.output_names, {self.input_name: letterbox_image(rgb, lb)})
-        return decode(out0, out1, lb, self.class_map, self.params)
+        return decode(out0, out1, lb, self.class_map, self.params, self.layout)
 
 
 _DIGESTS: dict = {}
@@ -273,7 +345,7 @@ def weights_version(path, class_map=None) -> str:
     weights written over the same path are not mistaken for the cached ones."""
     path = str(path) if path else ""
     if path in ("", "???"):
-        raise ValueError("segmenter=model needs segmenter.path=<YOLOv8/11-seg ONNX export>")
+        raise ValueError("segmenter=model needs segmenter.path=<YOLO-seg ONNX export (docs/segmenter_exports.md)>")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"segmenter.path={path}: no such ONNX file")
     cmap = Path(class_map) if class_map else DEFAULT_CLASS_MAP
