@@ -29,17 +29,21 @@ def test_the_tracker_follows_a_synthetic_hand_held_path(seq):
     np.testing.assert_allclose(res.poses[0], np.eye(4))  # the first frame defines the world
 
 
-def test_the_tracker_sees_the_same_frames_and_gives_the_same_poses_with_ground_truth_removed(seq):
-    """The tracker reads only colour and depth. Removing the ground truth leaves those bit for bit,
-    and the poses equal within 1e-5 m: Open3D's odometry is multi-threaded, so two runs on the
-    same frames are not bit-reproducible on a loaded machine (its reductions change order)."""
+def test_the_tracker_sees_the_same_frames_and_tracks_as_well_with_ground_truth_removed(seq):
+    """The tracker reads only colour and depth: removing the ground truth leaves those bit for
+    bit, and the tracker follows the path as well. Its poses are not compared bit for bit: Open3D's
+    odometry differs between two runs on the same frames by up to 9 mm here, even on one OpenMP
+    thread (measured: 6 runs, 0 to 8.9 mm apart), so equality would flake on any machine."""
     bare = seq.without_ground_truth()
+    gt = np.stack([f.pose for f in seq])
     for i in range(len(seq)):
         a, b = seq[i], bare[i]
         assert b.pose is None and b.labels is None
         np.testing.assert_array_equal(a.color, b.color)
         np.testing.assert_array_equal(a.depth, b.depth)
-    np.testing.assert_allclose(_track(bare).poses, _track(seq).poses, rtol=0, atol=1e-5)
+    for res in (_track(bare), _track(seq)):
+        assert not res.lost.any()
+        assert absolute_trajectory_error(res.poses, gt).rmse < 0.02
 
 
 def test_invalid_frames_get_no_pose_and_a_blank_frame_is_flagged_lost(seq):
