@@ -3,6 +3,13 @@
 Layout: ``<root>/<dataset>/<scene>/<step>/<key>.zarr`` (Zarr v3 groups), ``root`` a local path or any
 fsspec URL (``s3://bucket/semrecon``, ``memory://...``).
 
+* Names are single safe path components (``flows.store_names``), so a scene such as
+  ``../../escape`` is refused, naming it; a 7-Scenes scene ``chess/seq-01`` lives in the folder
+  ``chess+seq-01`` (refs keep the scene's own name). Every artifact path is also checked to lie
+  under the root before anything is read or written there, on local disk and fsspec URLs alike.
+* A full disk while writing ends in an ``OSError`` (ENOSPC) naming the store and saying that a
+  rerun resumes: what was complete stays complete, the partial artifact is removed.
+
 * The cache ``key`` of an artifact is a hash of (step name, step VERSION, the config subtree the step
   reads, the digests of its upstream artifacts): change one step's parameter and only that step and
   what depends on it get new keys.
@@ -22,7 +29,9 @@ import contextlib
 import fcntl
 import hashlib
 import json
+import errno
 import os
+import posixpath
 import shutil
 import socket
 import uuid
@@ -34,9 +43,12 @@ import numpy as np
 import zarr
 from zarr.storage import FsspecStore, LocalStore
 
+from flows.store_names import check_name, scene_folder, scene_of_folder
+
 FORMAT_VERSION = 1  # bump when the layout of the store itself changes
 _TMP_MARK = ".partial-"
 _HOST = socket.gethostname().replace("-", "_")
+_NO_SPACE = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
 
 
 @dataclass(frozen=True)
@@ -142,7 +154,18 @@ class ArtifactStore:
 
     # -- naming ---------------------------------------------------------------------------------
     def path(self, dataset: str, scene: str, step: str, key: str) -> str:
-        return f"{self._base}/{dataset}/{scene}/{step}/{key}.zarr"
+        """Where the artifact lives; ``ValueError`` naming the value for a name that would leave the root."""
+        parts = (check_name(dataset, "dataset"), scene_folder(scene), check_name(step, "step"), check_name(key, "key"))
+        return self._inside_root("/".join((self._base, *parts[:3], f"{parts[3]}.zarr")), f"{dataset}/{scene}/{step}/{key}")
+
+    def _inside_root(self, path: str, what: str) -> str:
+        # The names above cannot leave the root; this checks the joined path itself, so no other
+        # route to it (a future caller, an odd root) can either.
+        norm = os.path.normpath if self.local else posixpath.normpath
+        base = norm(self._base)
+        if os.path.commonpath([base, norm(path)]) != base:
+            raise ValueError(f"artifact {what!r} resolves to {path}, outside the store {self.root}: refused")
+        return path
 
     def _zarr_store(self, path: str, read_only: bool):
         if self.local:
@@ -176,16 +199,34 @@ class ArtifactStore:
 
     def list(self, dataset: str | None = None, scene: str | None = None, step: str | None = None) -> list[ArtifactRef]:
         """Complete artifacts matching the given names (None = any), sorted by path."""
-        pattern = "/".join([self._base, dataset or "*", scene or "*", step or "*", "*.zarr"])
         refs = []
-        for path in sorted(self.fs.glob(pattern)):
+        for path in sorted(self.fs.glob(self._pattern(dataset, scene, step, "*.zarr"))):
             parts = path.rstrip("/").split("/")
             if _TMP_MARK in parts[-1] or parts[-1].endswith(".lock"):
                 continue
-            ref = self.lookup(parts[-4], parts[-3], parts[-2], parts[-1][: -len(".zarr")])
+            names = self._names_of(path)
+            ref = self.lookup(*names) if names is not None else None
             if ref is not None:
                 refs.append(ref)
         return refs
+
+    def _pattern(self, dataset: str | None, scene: str | None, step: str | None, name: str) -> str:
+        names = [check_name(dataset, "dataset") if dataset else "*", scene_folder(scene) if scene else "*",
+                 check_name(step, "step") if step else "*"]
+        return "/".join([self._base, *names, name])
+
+    @staticmethod
+    def _names_of(path: str) -> tuple[str, str, str, str] | None:
+        """(dataset, scene, step, key) of a folder a glob found, or None for one the store did not
+        name (an older layout, a stray folder)."""
+        parts = path.rstrip("/").split("/")
+        key = parts[-1].split(".zarr", 1)[0]
+        try:
+            scene = scene_of_folder(parts[-3])
+            scene_folder(scene)
+            return check_name(parts[-4], "dataset"), scene, check_name(parts[-2], "step"), check_name(key, "key")
+        except (ValueError, IndexError):
+            return None
 
     # -- writing --------------------------------------------------------------------------------
     def writer(self, dataset: str, scene: str, step: str, key: str) -> "_WriteTransaction":
@@ -212,14 +253,13 @@ class ArtifactStore:
 
     def remove_leftovers(self, dataset: str | None = None, scene: str | None = None) -> list[str]:
         """Delete temporary and incomplete artifact folders (crashed writers). Returns their paths."""
-        pattern = "/".join([self._base, dataset or "*", scene or "*", "*", "*.zarr*"])
         removed = []
-        for path in self.fs.glob(pattern):
+        for path in self.fs.glob(self._pattern(dataset, scene, None, "*.zarr*")):
             name = path.rstrip("/").split("/")[-1]
-            parts = path.rstrip("/").split("/")
-            if name.endswith(".lock"):
+            names = self._names_of(path)
+            if name.endswith(".lock") or names is None:
                 continue
-            if _TMP_MARK in name or self.lookup(parts[-4], parts[-3], parts[-2], name[: -len(".zarr")]) is None:
+            if _TMP_MARK in name or self.lookup(*names) is None:
                 self.fs.rm(path, recursive=True)
                 removed.append(path)
         return removed
@@ -253,16 +293,43 @@ class _WriteTransaction:
             _remove_dead_writers(self.final)
         elif self.store.fs.exists(self.final):
             self.store.fs.rm(self.final, recursive=True)  # an incomplete leftover: lookup said so
-        group = zarr.open_group(self.store._zarr_store(self.tmp, False), mode="w")
-        group.attrs["complete"] = False
+        try:
+            group = zarr.open_group(self.store._zarr_store(self.tmp, False), mode="w")
+            group.attrs["complete"] = False
+        except OSError as e:
+            self._discard()
+            self._raise_if_no_space(e)
+            raise
         self.writer = ArtifactWriter(group)
         return self.writer
 
+    def _discard(self) -> None:
+        if self.store.local:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def _raise_if_no_space(self, exc: BaseException) -> None:
+        """A full disk (or quota) while writing: say which store, and that nothing is lost."""
+        if _no_space(exc):
+            raise OSError(
+                errno.ENOSPC,
+                f"no space left on the device of the store {self.store.root} while writing "
+                f"{self.store.uri(self.final)}: free some space (or set paths.store to another disk) and "
+                "rerun the same command; the artifacts already complete are kept and the rerun resumes from them",
+            ) from exc
+
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
-            if self.store.local:
-                shutil.rmtree(self.tmp, ignore_errors=True)
+            self._discard()
+            self._raise_if_no_space(exc)
             return
+        try:
+            self._commit()
+        except OSError as e:
+            self._discard()
+            self._raise_if_no_space(e)
+            raise
+
+    def _commit(self) -> None:
         attrs = dict(self.writer.attrs)
         digest = self.writer.finish()
         meta = {"digest": digest, "step": self.names[2], "key": self.names[3], "timings": dict(self.writer.timings)}
@@ -287,6 +354,17 @@ class _WriteTransaction:
         self.ref = self.writer.ref = self.store.lookup(*self.names)
         if self.ref is None:
             raise RuntimeError(f"artifact {self.final} was written but does not read back as complete")
+
+
+def _no_space(exc: BaseException | None) -> bool:
+    """True when ``exc`` or an exception it was raised from is a full disk (ENOSPC / EDQUOT)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in _NO_SPACE:
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _remove_dead_writers(final: str) -> None:

@@ -1,6 +1,7 @@
 """The artifact store: cache keys, the completion protocol, listing, and fsspec roots."""
 
 import os
+import re
 
 import numpy as np
 import pytest
@@ -117,3 +118,79 @@ def test_timings_are_stored_but_not_part_of_the_digest(tmp_path):
         refs.append(w.ref)
     assert refs[0].digest == refs[1].digest
     assert store.open(refs[1]).attrs["timings"] == {"compute_seconds": 2.0}
+
+
+ESCAPES = ["../../../escape", "..", ".", "", "/tmp/abs", "a/../../b", "a//b", "a\\..\\b", ".hidden", "x*", "s3://b/x"]
+
+
+@pytest.mark.parametrize("root", ["local", "memory"])
+@pytest.mark.parametrize("scene", ESCAPES)
+def test_a_scene_name_that_could_leave_the_store_is_refused_naming_it(tmp_path, root, scene):
+    url = str(tmp_path / "x" / "store") if root == "local" else f"memory://escape-{root}/x/store"
+    store = ArtifactStore(url)
+    with pytest.raises(ValueError, match=re.escape(repr(scene))):
+        store.write("synthetic", scene, "frames", "k", {"x": np.arange(2)}, {})
+    with pytest.raises(ValueError, match=re.escape(repr(scene))):
+        store.lookup("synthetic", scene, "frames", "k")
+    if root == "local":
+        assert not (tmp_path / "escape").exists() and not (tmp_path / "x" / "store").exists()
+    else:
+        assert store.fs.find(f"/escape-{root}") == []
+
+
+@pytest.mark.parametrize("field", ["dataset", "step", "key"])
+def test_dataset_step_and_key_names_are_single_components_too(tmp_path, field):
+    names = {"dataset": "d", "scene": "s", "step": "frames", "key": "k"}
+    names[field] = "../up"
+    with pytest.raises(ValueError, match=rf"{field} name '\.\./up'"):
+        ArtifactStore(str(tmp_path / "store")).write(**names, arrays={"x": np.zeros(1)}, attrs={})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_path_outside_the_root_is_refused_even_if_a_name_got_through(tmp_path, monkeypatch):
+    import flows.store
+
+    monkeypatch.setattr(flows.store, "scene_folder", lambda scene: scene)  # a name check gone wrong
+    store = ArtifactStore(str(tmp_path / "store"))
+    with pytest.raises(ValueError, match="outside the store"):
+        store.write("d", "../../escape", "frames", "k", {"x": np.zeros(1)}, {})
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    remote = ArtifactStore("memory://inside-check/store")
+    with pytest.raises(ValueError, match="outside the store"):
+        remote.lookup("d", "../../escape", "frames", "k")
+
+
+def test_a_seven_scenes_scene_with_a_folder_is_one_store_folder_and_listed(tmp_path):
+    store = ArtifactStore(str(tmp_path))
+    ref = store.write("sevenscenes", "chess/seq-01", "frames", "k", {"x": np.zeros(1)}, {})
+    assert ref.uri == str(tmp_path / "sevenscenes" / "chess+seq-01" / "frames" / "k.zarr")
+    assert store.list() == [ref] == store.list(scene="chess/seq-01")
+    assert ref.scene == "chess/seq-01"
+
+
+@pytest.mark.parametrize("root", ["local", "memory"])
+def test_a_full_disk_names_the_store_and_says_a_rerun_resumes(tmp_path, monkeypatch, root):
+    import errno
+
+    from zarr.storage import FsspecStore, LocalStore
+
+    url = str(tmp_path / "store") if root == "local" else "memory://full-disk/store"
+    store = ArtifactStore(url)
+    done = store.write("d", "s", "frames", "k0", {"x": np.arange(3)}, {})
+    cls = LocalStore if root == "local" else FsspecStore
+    real_set = cls.set
+
+    async def full(self, key, value):
+        if key.startswith("x/c"):  # the first chunk of the array: the disk fills mid-artifact
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return await real_set(self, key, value)
+
+    monkeypatch.setattr(cls, "set", full)
+    with pytest.raises(OSError, match=r"no space left on the device of the store .*store.*rerun .* resumes") as e:
+        store.write("d", "s", "poses", "k1", {"x": np.arange(4)}, {})
+    assert e.value.errno == errno.ENOSPC and url in str(e.value)
+    assert store.lookup("d", "s", "poses", "k1") is None and store.lookup("d", "s", "frames", "k0") == done
+    if root == "local":
+        assert list((tmp_path / "store" / "d" / "s" / "poses").iterdir()) == []  # no partial left
+    monkeypatch.setattr(cls, "set", real_set)  # space freed: the rerun writes it
+    assert store.write("d", "s", "poses", "k1", {"x": np.arange(4)}, {}) == store.lookup("d", "s", "poses", "k1")
