@@ -107,16 +107,40 @@ def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
     )
 
 
-def check_pose(T: np.ndarray, where: str) -> np.ndarray:
-    """Return ``T`` as float64 4x4 or raise ``ValueError`` saying what is wrong and ``where``."""
+# Pose files of real datasets store rotations to a few digits: the official 7-Scenes files are
+# orthonormal only to 1e-4..4e-4 (det 0.9995-0.9999). A rotation off by up to this much is read as
+# the nearest rotation (SVD); one farther off is not a rotation that lost digits but a wrong file.
+POSE_ORTHONORMAL_TOL = 1e-2
+
+
+def nearest_rigid(T: np.ndarray, where: str, tol: float = POSE_ORTHONORMAL_TOL) -> tuple[np.ndarray, float]:
+    """``(T', correction)``: ``T`` with its rotation replaced by the nearest rotation (SVD
+    projection) and its last row set to 0 0 0 1, and the largest absolute change of any rotation
+    entry. ``ValueError`` naming ``where`` when ``T`` is not 4x4, not finite, or farther than
+    ``tol`` from rigid (``R R^T - I``, ``det R - 1`` or the last row)."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"{where}: pose has shape {T.shape}, expected 4x4")
     if not np.all(np.isfinite(T)):
         raise ValueError(f"{where}: pose contains NaN or inf (ScanNet marks invalid poses with -inf)")
-    if not is_rigid(T):
-        raise ValueError(f"{where}: pose is not rigid (rotation not orthonormal or last row not 0 0 0 1)")
-    return T
+    R = T[:3, :3]
+    off = max(float(np.abs(R @ R.T - np.eye(3)).max()), abs(float(np.linalg.det(R)) - 1.0),
+              float(np.abs(T[3] - [0, 0, 0, 1]).max()))
+    if off > tol:
+        raise ValueError(f"{where}: pose is not rigid (rotation not orthonormal or last row not 0 0 0 1: "
+                         f"off by {off:.2g}, more than the {tol:g} that rounded files need)")
+    U, _, Vt = np.linalg.svd(R)
+    fixed = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    out = T.copy()
+    out[:3, :3] = fixed
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out, float(np.abs(fixed - R).max())
+
+
+def check_pose(T: np.ndarray, where: str) -> np.ndarray:
+    """``T`` as a float64 rigid 4x4 (rounding in the file corrected, see ``nearest_rigid``), or
+    ``ValueError`` saying what is wrong and ``where``."""
+    return nearest_rigid(T, where)[0]
 
 
 def quaternion_to_matrix(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:

@@ -57,6 +57,8 @@ class RGBDSequence:
     are registered, i.e. share a centre and orientation and differ at most in intrinsics/size).
     ``load_frame(i)`` returns frame ``i``; it raises ``ValueError`` / ``FileNotFoundError`` naming
     the file and frame on bad input. ``load_ground_truth()`` returns the scene ground truth or None.
+    ``attrs`` holds what the reader found out about the files, for the frames artifact's attributes
+    and metrics.json (JSON values; e.g. 7-Scenes' ``pose_correction_max``).
     """
 
     dataset: str
@@ -70,6 +72,7 @@ class RGBDSequence:
     has_labels: bool = False
     load_ground_truth: Optional[Callable[[], Optional[SceneGroundTruth]]] = field(default=None, repr=False)
     source: str = ""
+    attrs: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.timestamps)

@@ -62,3 +62,23 @@ def test_transform_applies_rotation_then_translation():
     T[:3, :3] = quaternion_to_matrix(0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4))
     T[:3, 3] = [1, 2, 3]
     np.testing.assert_allclose(transform(T, np.array([[1.0, 0, 0]])), [[1, 3, 3]], atol=1e-12)
+
+
+def test_a_rotation_rounded_as_real_pose_files_are_is_read_as_the_nearest_rotation():
+    from tasks.camera import POSE_ORTHONORMAL_TOL, nearest_rigid
+
+    a = np.deg2rad(35.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R @ np.diag([0.9998, 0.9999, 0.9998]), (1.0, 2.0, 3.0)  # det 0.9995
+    T[3] = (0.0, 0.0, 0.0, 1.0 + 1e-7)
+    assert not is_rigid(T)  # the strict check real 7-Scenes files failed
+    fixed, correction = nearest_rigid(T, "frame-000000.pose.txt")
+    np.testing.assert_allclose(fixed[:3, :3], R, atol=1e-12)
+    assert fixed[3].tolist() == [0, 0, 0, 1] and fixed[:3, 3].tolist() == [1.0, 2.0, 3.0]
+    assert correction == pytest.approx(2e-4 * np.cos(a), rel=1e-3) and is_rigid(fixed)
+    np.testing.assert_array_equal(check_pose(T, "x"), fixed)
+    worse = T.copy()
+    worse[:3, :3] = R * (1 - 2 * POSE_ORTHONORMAL_TOL)
+    with pytest.raises(ValueError, match=r"frame-9\.pose\.txt: pose is not rigid .*off by 0\.059"):
+        nearest_rigid(worse, "frame-9.pose.txt")

@@ -46,10 +46,36 @@ def check_common_options(dataset: str, depth_scale, intrinsics, max_depth, strid
         parts = [intrinsics[k] for k in sorted(nested)] if nested else [intrinsics]
         if nested and set(intrinsics) - nested:
             raise TypeError(f"{dataset}: intrinsics mixes 'color'/'depth' with flat keys {sorted(set(intrinsics) - nested)}")
-        for part in parts:
+        for sub, part in zip(sorted(nested) or [None], parts):
             unknown = set(part) - set(_INTRINSIC_KEYS) if isinstance(part, dict) else {"<not a dict>"}
             if unknown:
                 raise TypeError(f"{dataset}: unknown intrinsics key(s) {sorted(unknown)}; expected fx, fy, cx, cy")
+            for key, value in part.items():
+                _check_intrinsic(dataset, "dataset.intrinsics." + (f"{sub}." if sub else "") + key, value)
+
+
+def _check_intrinsic(dataset: str, option: str, value) -> None:
+    """Each intrinsics value is a finite number of pixels, focal lengths positive: ``fx: 0`` would
+    otherwise surface as a camera error that names no option."""
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not number or not np.isfinite(value):
+        raise ValueError(f"{dataset}: {option} must be a number of pixels, got {value!r}")
+    if option.rsplit(".", 1)[-1] in ("fx", "fy") and not value > 0:
+        raise ValueError(f"{dataset}: {option} must be a positive focal length in pixels, got {value!r}")
+
+
+def scene_path(dataset: str, root: Path, scene: Optional[str]) -> Path:
+    """``root / scene`` (``root`` for no scene); ``ValueError`` naming ``dataset.scene`` for a scene
+    that is not a relative path below ``root``: the scene name also names the run's artifacts, and
+    ``../..`` must reach neither other folders' files nor the places outside the store."""
+    if scene is None or scene == "":
+        return Path(root)
+    text = str(scene)
+    parts = text.replace("\\", "/").split("/")
+    if Path(text).is_absolute() or any(p in ("", ".", "..") for p in parts):
+        raise ValueError(f"{dataset}: dataset.scene={text!r} must name a folder under dataset.root "
+                         "(a relative path, no '..', '.' or empty parts)")
+    return Path(root) / text
 
 
 def _replace(cam: PinholeCamera, values: dict) -> PinholeCamera:
@@ -104,6 +130,7 @@ def make_sequence(
     has_labels: bool = False,
     load_ground_truth: Optional[Callable[[], Optional[SceneGroundTruth]]] = None,
     check_first: bool = True,
+    attrs: Optional[dict] = None,
 ) -> RGBDSequence:
     """An ``RGBDSequence`` over the frames ``load_raw(i)`` (i = the dataset's i-th frame).
 
@@ -148,6 +175,7 @@ def make_sequence(
         has_labels=has_labels,
         load_ground_truth=load_ground_truth,
         source=source,
+        attrs=dict(attrs or {}),
     )
     if check_first:
         load(0)

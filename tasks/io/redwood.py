@@ -113,7 +113,7 @@ def open_redwood(
     """A Redwood / Open3D RGB-D folder as an ``RGBDSequence`` (see module docstring)."""
     C.check_common_options("redwood", depth_scale, intrinsics, max_depth, stride, max_frames)
     root = Path(root)
-    d = root / scene if scene else root
+    d = C.scene_path("redwood", root, scene)
     if not d.is_dir():
         raise FileNotFoundError(f"redwood: folder {d} not found")
     name = scene or d.name

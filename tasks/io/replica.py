@@ -75,7 +75,7 @@ def open_replica(
     """A NICE-SLAM Replica scene (``root/scene`` or ``root``) as an ``RGBDSequence``."""
     C.check_common_options("replica", depth_scale, intrinsics, max_depth, stride, max_frames)
     root = Path(root)
-    d = root / scene if scene else root
+    d = C.scene_path("replica", root, scene)
     if not (d / "results").is_dir():
         raise FileNotFoundError(f"replica: {d / 'results'} not found")
     name = scene or d.name

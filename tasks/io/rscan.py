@@ -160,6 +160,7 @@ def _scan_dir(root: Path, scene: Optional[str]) -> tuple[Path, str]:
         if is_scan(root):
             return root, root.name
         raise ValueError(f"rscan: {root} is not a scan folder (no sequence/ or sequence.zip); pass scene=")
+    C.scene_path("rscan", root, scene)  # refuses '..' and absolute scenes
     for d in (root / scene, root / "scans" / scene, root):
         if is_scan(d) and (d is not root or root.name == scene):
             return d, scene

@@ -106,6 +106,7 @@ def _scene_dir(root: Path, scene: Optional[str]) -> tuple[Path, str]:
         if _is_scene_dir(root):
             return root, root.name
         raise ValueError(f"scannet: {root} is not a scene folder (no color/, depth/ or .sens); pass scene=")
+    C.scene_path("scannet", root, scene)  # refuses '..' and absolute scenes
     for d in (root / "scans" / scene, root / "scans_test" / scene, root / scene):
         if d.is_dir():
             return d, scene

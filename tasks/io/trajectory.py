@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.camera import check_pose, matrix_to_quaternion, quaternion_to_matrix
+from tasks.camera import check_pose, matrix_to_quaternion, nearest_rigid, quaternion_to_matrix
 
 
 def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -82,9 +82,12 @@ def write_redwood_log(path: str | Path, poses: np.ndarray) -> None:
     Path(path).write_text("\n".join(out) + "\n")
 
 
-def read_scannet_pose(path: str | Path) -> np.ndarray:
-    """One ScanNet ``pose/N.txt`` (4 rows of 4 numbers, camera-to-world). Invalid poses, which
-    ScanNet writes as ``-inf``, come back as a matrix of NaN so callers can count and skip them."""
+def read_matrix_pose(path: str | Path) -> tuple[np.ndarray, float]:
+    """``(pose, correction)`` of a text file of 4 rows of 4 numbers, camera-to-world (ScanNet
+    ``pose/N.txt``, 7-Scenes ``frame-N.pose.txt``): the rotation re-orthonormalised as
+    ``tasks.camera.nearest_rigid`` does, and the largest change it made to a rotation entry.
+    Invalid poses, which ScanNet writes as ``-inf``, come back as a matrix of NaN (correction 0)
+    so callers can count and skip them."""
     path = Path(path)
     try:
         T = np.loadtxt(path, dtype=np.float64)
@@ -93,8 +96,13 @@ def read_scannet_pose(path: str | Path) -> np.ndarray:
     if T.shape != (4, 4):
         raise ValueError(f"{path}: pose has shape {T.shape}, expected 4x4")
     if not np.all(np.isfinite(T)):
-        return np.full((4, 4), np.nan)
-    return check_pose(T, str(path))
+        return np.full((4, 4), np.nan), 0.0
+    return nearest_rigid(T, str(path))
+
+
+def read_scannet_pose(path: str | Path) -> np.ndarray:
+    """One ScanNet ``pose/N.txt`` (see ``read_matrix_pose``)."""
+    return read_matrix_pose(path)[0]
 
 
 def read_trajectory(path: str | Path) -> tuple[np.ndarray | None, np.ndarray]:

@@ -2,14 +2,15 @@
 
 TUM RGB-D (``rgbd_dataset_freiburgN_<name>/``): ``rgb.txt`` and ``depth.txt`` (``timestamp file``
 per line, ``#`` comments), ``rgb/*.png`` (640x480 8-bit), ``depth/*.png`` (16-bit, 5000 units per
-metre, 0 = invalid; registered to the colour camera by the driver, so one camera serves both),
-``groundtruth.txt`` (``timestamp tx ty tz qx qy qz qw``, camera-to-world). Colour and depth are
-paired as TUM's ``associate.py`` does: candidate pairs with ``|t_rgb - t_depth| < max_difference``
-(0.02 s), taken greedily by increasing difference (ties by stamp), each stamp used once, then
-sorted by colour stamp. Frames are paired to ground-truth poses the same way; a frame with no
-pose within ``max_difference`` gets a NaN pose. Timestamps are the colour stamps. A folder with
-an ``associations.txt`` (``t file t file``, either order) instead of rgb.txt / depth.txt is
-read as it pairs them.
+metre, 0 = invalid; 65535 is invalid too: it would read as 13.1 m, beyond any Kinect's range;
+registered to the colour camera by the driver, so one camera serves both), ``groundtruth.txt``
+(``timestamp tx ty tz qx qy qz qw``, camera-to-world). Colour and depth are paired as TUM's
+``associate.py`` does: candidate pairs with ``|t_rgb - t_depth| < max_difference`` (0.02 s), taken
+greedily by increasing difference (ties by stamp), each stamp used once, then sorted by colour
+stamp. Frames are paired to ground-truth poses the same way; a frame with no pose within
+``max_difference`` gets a NaN pose. Timestamps are the colour stamps. A folder with an
+``associations.txt`` (``t file t file``, either order) instead of rgb.txt / depth.txt is read as it
+pairs them.
 
 Default intrinsics come from the folder name (TUM's published calibrated colour camera, 640x480;
 distortion is not modelled): freiburg1 517.3 516.5 318.6 255.3, freiburg2 520.9 521.0 325.1
@@ -50,6 +51,7 @@ TUM_INTRINSICS = {
 ROS_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)
 ICL_INTRINSICS = (481.20, 480.0, 319.5, 239.5)
 TUM_DEPTH_SCALE = 5000.0
+INVALID_DEPTH = 65535
 ASSOCIATION_NAMES = ("associations.txt", "association.txt", "associate.txt", "assoc.txt")
 _FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
 
@@ -109,7 +111,7 @@ def _open(dataset, root, scene, *, default_K, flip_y, association, groundtruth, 
           depth_scale, intrinsics, max_depth, stride, max_frames) -> RGBDSequence:  # fmt: skip
     C.check_common_options(dataset, depth_scale, intrinsics, max_depth, stride, max_frames)
     root = Path(root)
-    seq_dir = root / scene if scene is not None else root
+    seq_dir = C.scene_path(dataset, root, scene)
     if not seq_dir.is_dir():
         raise FileNotFoundError(f"{dataset}: sequence folder {seq_dir} not found")
     name = scene or seq_dir.name
@@ -131,7 +133,7 @@ def _open(dataset, root, scene, *, default_K, flip_y, association, groundtruth, 
             poses[i] = gt_T[j]
     try:
         h, w = read_color(seq_dir / pairs[0][1]).shape[:2]
-        dh, dw = read_depth(seq_dir / pairs[0][2], scale).shape
+        dh, dw = read_depth(seq_dir / pairs[0][2], scale, invalid_values=(INVALID_DEPTH,)).shape
     except (FileNotFoundError, ValueError) as e:
         raise type(e)(f"{dataset}/{name} frame 0: {e}") from e
     fx, fy, cx, cy = default_K(name)
@@ -139,7 +141,7 @@ def _open(dataset, root, scene, *, default_K, flip_y, association, groundtruth, 
 
     def load_raw(k: int) -> Frame:
         _, rgb_file, depth_file = pairs[k]
-        color, depth = read_color(seq_dir / rgb_file), read_depth(seq_dir / depth_file, scale)
+        color, depth = read_color(seq_dir / rgb_file), read_depth(seq_dir / depth_file, scale, invalid_values=(INVALID_DEPTH,))
         pose = poses[k] if poses is not None else None
         return Frame(k, 0.0, color, depth, pose, source=f"{seq_dir / rgb_file} + {depth_file}")
 

@@ -82,3 +82,40 @@ def test_empty_sequence_is_an_error(tmp_path):
     (tmp_path / "chess" / "seq-01").mkdir(parents=True)
     with pytest.raises(ValueError, match="no frames found"):
         open_sevenscenes(tmp_path, "chess/seq-01")
+
+
+def _official_like(T: np.ndarray) -> np.ndarray:
+    """``T`` as the official pose files store it: the rotation scaled by 0.9998 / 0.9999 / 0.9998
+    along its axes (det 0.9995, R R^T off by up to 4e-4, as measured on chess and redkitchen) and
+    printed with 7 significant digits."""
+    out = T.copy()
+    out[:3, :3] = T[:3, :3] @ np.diag([0.9998, 0.9999, 0.9998])
+    return np.array([[float(f"{v:.7e}") for v in row] for row in out])
+
+
+def test_official_pose_files_off_by_4e_4_are_read_as_the_nearest_rotation_and_the_correction_kept(tmp_path, write):
+    d = _seq(tmp_path, write)
+    truth = [write.pose(0.01 * i, -0.2, 0.3, yaw_deg=3 * i) for i in range(3)]
+    for i, T in enumerate(truth):
+        rough = _official_like(T)
+        assert 4e-4 > np.abs(rough[:3, :3] @ rough[:3, :3].T - np.eye(3)).max() > 1e-4
+        assert 0.9995 <= np.linalg.det(rough[:3, :3]) < 0.9996
+        (d / f"frame-{i:06d}.pose.txt").write_text(
+            "\n".join("\t".join(f"{v:.7e}" for v in row) for row in rough) + "\n")
+    seq = open_sevenscenes(tmp_path, "chess/seq-01", intrinsics=K_SMALL)
+    for i in range(3):  # frame 0 included: it used to refuse the whole sequence
+        R = seq[i].pose[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert abs(np.linalg.det(R) - 1.0) < 1e-12
+        np.testing.assert_allclose(seq[i].pose, truth[i], atol=1e-6)  # the rotation the file rounded
+    # the nearest rotation of R diag(s) is R: the largest change is the largest 1 - s, 2e-4
+    assert seq.attrs["pose_correction_max"] == pytest.approx(2e-4, abs=2e-6)
+
+
+def test_a_pose_far_from_rigid_fails_only_its_own_frame_frame_0_included(tmp_path, write):
+    d = _seq(tmp_path, write)
+    write.matrix_txt(d / "frame-000000.pose.txt", np.diag([1.0, 1.0, 1.05, 1.0]))
+    seq = open_sevenscenes(d, intrinsics=K_SMALL)  # opens: on_bad_frame=skip can skip frame 0
+    with pytest.raises(ValueError, match=r"frame 0.*frame-000000\.pose\.txt: pose is not rigid.*off by 0\.1,"):
+        seq[0]
+    assert seq[1].pose is not None and seq.attrs["pose_correction_max"] < 1e-5

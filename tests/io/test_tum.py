@@ -164,3 +164,15 @@ def test_empty_tum_sequence_is_an_error(tmp_path):
     (tmp_path / "seq" / "depth.txt").write_text("# nothing\n")
     with pytest.raises(ValueError, match="no frames found"):
         open_tum(tmp_path / "seq")
+
+
+def test_tum_depth_of_65535_is_invalid_not_13_metres(tmp_path, write):
+    d = _tum_sequence(tmp_path, write)
+    t = sorted((d / "depth").iterdir())[0]
+    raw = write.ramp(5000)
+    raw[1, 2] = 65535
+    write.png(t, raw)
+    seq = open_tum(d, intrinsics=K_SMALL)
+    depth = seq[0].depth
+    assert depth[1, 2] == 0.0 and depth.max() < 13.0
+    assert depth[0, 0] == pytest.approx(1.0)
