@@ -11,6 +11,11 @@ pixel alone moved the mean surface error from 0.6 mm to 1.7 mm). semrecon puts t
 file's cx and cy; pass ``pixel_center_offset=0`` to keep the published numbers. An ``intrinsics``
 override is taken as already in semrecon's convention (no offset applied to it).
 No timestamps: frame i gets i / 30 s.
+
+Ground truth mesh: ``<root>/<scene>_mesh.ply`` beside the scene folder (NICE-SLAM's layout:
+``Replica/room0/`` and ``Replica/room0_mesh.ply``), in the world frame of ``traj.txt``, read when
+present (``seq.ground_truth()``; no labels, colours when the file has them). A mesh elsewhere:
+``gt_mesh=`` of ``semrecon score``.
 """
 
 from __future__ import annotations
@@ -24,7 +29,8 @@ import numpy as np
 from tasks.camera import PinholeCamera, check_pose
 from tasks.io import _common as C
 from tasks.io.images import read_color, read_depth
-from tasks.sequence import Frame, RGBDSequence
+from tasks.io.meshfiles import ply_triangles, read_ply
+from tasks.sequence import Frame, RGBDSequence, SceneGroundTruth
 
 NICE_SLAM_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
 
@@ -61,6 +67,28 @@ def read_replica_trajectory(path: str | Path) -> np.ndarray:
     return np.asarray(poses).reshape(-1, 4, 4)
 
 
+def read_replica_ground_truth(path: str | Path) -> SceneGroundTruth:
+    """The mesh of a NICE-SLAM ``<scene>_mesh.ply`` (vertices in metres, world frame; polygons
+    fan-split into triangles) as unlabelled scene ground truth."""
+    path = Path(path)
+    ply = read_ply(path)
+    v = ply.get("vertex", {})
+    if not all(k in v for k in "xyz"):
+        raise ValueError(f"{path}: vertices have no x, y, z properties")
+    verts = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
+    faces = ply_triangles(ply.get("face", {}).get("vertex_indices", np.zeros((0, 3))), path)
+    if len(faces) and (faces.min() < 0 or faces.max() >= len(verts)):
+        raise ValueError(f"{path}: face index out of range (file has {len(verts)} vertices)")
+    colors = np.stack([v[c] for c in ("red", "green", "blue")], 1).astype(np.uint8) if "red" in v else None
+    return SceneGroundTruth(verts, faces, vertex_colors=colors, source=str(path))
+
+
+def replica_mesh_path(scene_dir: str | Path) -> Path:
+    """Where NICE-SLAM's layout keeps a scene's mesh: ``<scene>_mesh.ply`` beside its folder."""
+    scene_dir = Path(scene_dir).resolve()
+    return scene_dir.parent / f"{scene_dir.name}_mesh.ply"
+
+
 def open_replica(
     root: str | Path,
     scene: Optional[str] = None,
@@ -89,6 +117,7 @@ def open_replica(
     off = float(pixel_center_offset)
     base = PinholeCamera(int(cam["w"]), int(cam["h"]), cam["fx"], cam["fy"], cam["cx"] - off, cam["cy"] - off)
     color_cam, depth_cam = C.override_cameras(base, base, intrinsics)
+    mesh_p = replica_mesh_path(d)
 
     def load_raw(k: int) -> Frame:
         n = numbers[k]
@@ -101,6 +130,7 @@ def open_replica(
         dataset="replica", name=name, source=str(d), color_camera=color_cam, depth_camera=depth_cam,
         timestamps=np.asarray(numbers, np.float64) / C.DEFAULT_FPS, load_raw=load_raw, stride=stride,
         max_frames=max_frames, max_depth=max_depth, has_poses=poses is not None,
+        load_ground_truth=(lambda: read_replica_ground_truth(mesh_p)) if mesh_p.is_file() else None,
     )  # fmt: skip
 
 

@@ -72,3 +72,18 @@ def test_list_scenes_lists_scene_folders_with_results(tmp_path, write):
     _scene(tmp_path, write, n=1)
     (tmp_path / "office0" / "results").mkdir(parents=True)
     assert list_scenes("replica", str(tmp_path)) == ["office0", "room0"]
+
+
+def test_the_nice_slam_mesh_beside_the_scene_folder_is_its_ground_truth(tmp_path, write):
+    _scene(tmp_path, write)
+    assert open_replica(tmp_path, "room0").ground_truth() is None  # no mesh: no reconstruction scores
+    verts = {"x": ("float", [0.0, 1.0, 1.0, 0.0, 2.0]), "y": ("float", [0.0, 0.0, 1.0, 1.0, 0.5]),
+             "z": ("float", [0.5] * 5), "red": ("uchar", [255] * 5), "green": ("uchar", [0] * 5),
+             "blue": ("uchar", [9] * 5)}
+    write.ply(tmp_path / "room0_mesh.ply", verts, [[0, 1, 2], [0, 2, 3], [1, 4, 2]])
+    gt = open_replica(tmp_path, "room0").ground_truth()
+    np.testing.assert_allclose(gt.vertices[:, :2], [[0, 0], [1, 0], [1, 1], [0, 1], [2, 0.5]])
+    assert gt.faces.tolist() == [[0, 1, 2], [0, 2, 3], [1, 4, 2]] and gt.vertex_labels is None
+    assert gt.vertex_colors[0].tolist() == [255, 0, 9] and gt.source.endswith("room0_mesh.ply")
+    seq = open_replica(tmp_path / "room0")  # root = the scene folder: the mesh is one up
+    assert seq.ground_truth() is not None and len(seq.ground_truth().faces) == 3
