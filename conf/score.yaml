@@ -18,6 +18,7 @@ scoring:
 trajectory: null   # TUM text, Redwood .log or ScanNet pose/ folder
 mesh: null         # PLY / OBJ in world coordinates
 labels: null       # ScanNet benchmark .txt: one NYU40 id per vertex of `mesh`
+gt_mesh: null      # PLY / OBJ ground truth for `mesh` (any dataset; default: the dataset's own)
 
 hydra:
   job:

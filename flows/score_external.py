@@ -9,6 +9,11 @@ within ``fusion.transfer_distance_m`` (else unlabelled, an error), ScanNet rules
 ``labels.txt`` with its ``semantic_mesh.ply`` and ``trajectory.txt`` gives back its
 ``labelfusion_miou``. Outputs ``labels_miou`` / ``labels_macc`` (+ ``_reconstructed``) and
 ``per_class.csv`` (the paper's Table II layout).
+
+Reconstruction scores need a ground-truth mesh: the dataset's (ScanNet, 3RScan, Replica's
+``<scene>_mesh.ply``, synthetic rooms), or ``gt_mesh=<PLY/OBJ>`` for any dataset (world frame of
+the dataset's ground-truth poses), which takes the dataset's place for ``mesh=``. Labels are
+always scored on the dataset's labelled mesh.
 """
 
 from __future__ import annotations
@@ -27,15 +32,28 @@ from tasks.io.trajectory import read_trajectory
 from tasks.tracking import poses_from_trajectory
 
 
-def _read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
+def _read_mesh(path: str, option: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
     import open3d as o3d
 
     if not os.path.exists(path):
-        raise FileNotFoundError(f"mesh={path}: no such file")
+        raise FileNotFoundError(f"{option}={path}: no such file")
     m = o3d.io.read_triangle_mesh(path)
     if len(m.vertices) == 0:
-        raise ValueError(f"mesh={path}: no vertices could be read")
+        raise ValueError(f"{option}={path}: no vertices could be read")
     return np.asarray(m.vertices), np.asarray(m.triangles)
+
+
+def _ground_truth_mesh(cfg: DictConfig, fr) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(vertices, faces) that ``mesh=`` is scored against: ``gt_mesh=`` or the dataset's, else None."""
+    path = cfg.get("gt_mesh")
+    if path:
+        v, f = _read_mesh(str(path), "gt_mesh")
+        if not len(f):
+            raise ValueError(f"gt_mesh={path}: no faces could be read (a ground-truth surface needs triangles)")
+        return v, f
+    if "gt_vertices" in fr:
+        return fr["gt_vertices"][:], fr["gt_faces"][:]
+    return None, None
 
 
 def _read_labels(path: str, num_vertices: int, mesh: str) -> np.ndarray:
@@ -74,6 +92,8 @@ def score_external(cfg: DictConfig, output_dir: str) -> dict:
         raise ValueError("semrecon score needs trajectory=<file> and/or mesh=<file> (and mesh= for labels=<file>)")
     if cfg.labels and not cfg.mesh:
         raise ValueError(f"labels={cfg.labels}: give mesh=<the PLY whose vertices the labels belong to>")
+    if cfg.get("gt_mesh") and not cfg.mesh:
+        raise ValueError(f"gt_mesh={cfg.gt_mesh}: give mesh=<the reconstruction to score against it>")
     ctx = SceneContext(ArtifactStore(cfg.paths.store), str(cfg.dataset.name), datasets.scene_id(cfg.dataset), cfg, bool(cfg.runner.progress))
     fr = ctx.store.open(run_step(GEOMETRY_STEPS[0], ctx, {}).ref)
     stamps, gt = fr["timestamps"][:], fr["gt_poses"][:]
@@ -84,11 +104,11 @@ def score_external(cfg: DictConfig, output_dir: str) -> dict:
         est = gt.copy()  # no trajectory: the mesh is taken as already in the ground-truth frame
     rec_v, rec_f = _read_mesh(cfg.mesh) if cfg.mesh else (np.zeros((0, 3)), np.zeros((0, 3), np.int64))
     labels = _read_labels(str(cfg.labels), len(rec_v), str(cfg.mesh)) if cfg.labels else None  # fail before scoring
-    has_gt_mesh = "gt_vertices" in fr and bool(cfg.mesh)
+    gt_v, gt_f = _ground_truth_mesh(cfg, fr) if cfg.mesh else (None, None)
     arrays = scoring_task.SceneArrays(
         camera=read_camera(fr), timestamps=stamps, valid=fr["valid"][:], gt_poses=gt, est_poses=est,
         depth=lambda i: fr["depth"][i], rec_vertices=rec_v, rec_faces=rec_f,
-        gt_vertices=fr["gt_vertices"][:] if has_gt_mesh else None, gt_faces=fr["gt_faces"][:] if has_gt_mesh else None,
+        gt_vertices=gt_v, gt_faces=gt_f,
     )  # fmt: skip
     metrics = scoring_task.score_scene(arrays, OmegaConf.to_container(cfg.scoring, resolve=True))
     if not cfg.trajectory:
@@ -97,7 +117,8 @@ def score_external(cfg: DictConfig, output_dir: str) -> dict:
     if cfg.labels:
         metrics.update(score_labels(labels, rec_v, est, fr, float(cfg.fusion.transfer_distance_m),
                                     os.path.basename(str(cfg.labels)), output_dir))
-    metrics.update(dataset=ctx.dataset, scene=ctx.scene, trajectory=cfg.trajectory, mesh=cfg.mesh, labels=cfg.labels)
+    metrics.update(dataset=ctx.dataset, scene=ctx.scene, trajectory=cfg.trajectory, mesh=cfg.mesh, labels=cfg.labels,
+                   gt_mesh=cfg.get("gt_mesh"))
     os.makedirs(output_dir, exist_ok=True)
     with open(os.path.join(output_dir, "metrics.json"), "w") as f:
         json.dump(metrics, f, indent=2)
