@@ -194,3 +194,23 @@ def test_a_full_disk_names_the_store_and_says_a_rerun_resumes(tmp_path, monkeypa
         assert list((tmp_path / "store" / "d" / "s" / "poses").iterdir()) == []  # no partial left
     monkeypatch.setattr(cls, "set", real_set)  # space freed: the rerun writes it
     assert store.write("d", "s", "poses", "k1", {"x": np.arange(4)}, {}) == store.lookup("d", "s", "poses", "k1")
+
+
+@pytest.mark.parametrize("dataset", ["synthetic", "redwood"])
+def test_a_run_whose_scene_would_escape_the_store_is_refused_before_writing_anything(tmp_path, dataset):
+    """``semrecon run +dataset.scene=../../../escape paths.store=scratch/x/store`` used to write all
+    its step folders to ``scratch/escape/``."""
+    from flows.config import compose
+    from flows.reconstruct import reconstruct
+    from tests.flows.conftest import SMALL
+
+    (tmp_path / "scratch" / "escape" / "depth").mkdir(parents=True)  # a redwood-like folder there
+    before = sorted((tmp_path / "scratch").rglob("*"))
+    chosen = SMALL if dataset == "synthetic" else ["dataset=redwood", f"dataset.root={tmp_path / 'scratch' / 'x'}",
+                                                   "runner.progress=false"]
+    scene = "+dataset.scene" if dataset == "synthetic" else "dataset.scene"
+    cfg = compose([*chosen, f"{scene}=../../../escape", f"paths.store={tmp_path / 'scratch' / 'x' / 'store'}",
+                   f"paths.outputs={tmp_path / 'outputs'}"])
+    with pytest.raises(ValueError, match=re.escape("'../../../escape'")):
+        reconstruct(cfg, str(tmp_path / "out"))
+    assert sorted((tmp_path / "scratch").rglob("*")) == before  # no step folder, no store
