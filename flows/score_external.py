@@ -71,20 +71,22 @@ def _read_labels(path: str, num_vertices: int, mesh: str) -> np.ndarray:
 
 
 def score_labels(labels: np.ndarray, mesh_vertices: np.ndarray, est_poses: np.ndarray, fr, transfer_m: float, name: str,
-                 output_dir: str) -> dict:
-    """``labels_*`` metrics of per-vertex labels on the dataset's GT vertices; writes per_class.csv."""
+                 output_dir: str, observed: np.ndarray | None = None) -> dict:
+    """``labels_*`` metrics of per-vertex labels on the dataset's GT vertices (the headline on
+    those ``observed``, as in a run); writes per_class.csv."""
     from tasks.label_fusion import score_on_ground_truth
     from tasks.tables import write_table2_csv
 
     if "gt_vertex_labels" not in fr:
         raise ValueError("labels=: the dataset has no labelled ground-truth mesh to score them on")
     scored = score_on_ground_truth(mesh_vertices, labels, est_poses, fr["gt_poses"][:], fr["gt_vertices"][:],
-                                   fr["gt_vertex_labels"][:], transfer_m)
+                                   fr["gt_vertex_labels"][:], transfer_m, observed)
     if scored is None:
         raise ValueError("labels=: fewer than 3 frames have both poses, the mesh cannot be aligned")
     os.makedirs(output_dir, exist_ok=True)
     write_table2_csv(os.path.join(output_dir, "per_class.csv"), {name: scored.confusion})
-    return {**scored.metrics("labels_"), "labels_gt_vertices_reconstructed_share": scored.reconstructed_share}
+    return {**scored.metrics("labels_"), "labels_gt_vertices_reconstructed_share": scored.reconstructed_share,
+            "labels_gt_vertices_observed_share": scored.observed_share}
 
 
 def score_external(cfg: DictConfig, output_dir: str) -> dict:
@@ -115,8 +117,10 @@ def score_external(cfg: DictConfig, output_dir: str) -> dict:
         for k in [k for k in metrics if k.startswith(("ate_", "rpe_", "trajectory_"))]:
             metrics.pop(k)  # est = gt here: a trajectory error of zero would mean nothing
     if cfg.labels:
+        observed = (scoring_task.observed_points(fr["gt_vertices"][:], arrays, OmegaConf.to_container(cfg.scoring, resolve=True))
+                    if "gt_vertices" in fr else None)  # fmt: skip
         metrics.update(score_labels(labels, rec_v, est, fr, float(cfg.fusion.transfer_distance_m),
-                                    os.path.basename(str(cfg.labels)), output_dir))
+                                    os.path.basename(str(cfg.labels)), output_dir, observed))
     metrics.update(dataset=ctx.dataset, scene=ctx.scene, trajectory=cfg.trajectory, mesh=cfg.mesh, labels=cfg.labels,
                    gt_mesh=cfg.get("gt_mesh"))
     os.makedirs(output_dir, exist_ok=True)

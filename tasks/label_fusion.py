@@ -43,7 +43,7 @@ import numpy as np
 from tasks.camera import PinholeCamera
 from tasks.labels import colorize
 
-VERSION = "1"
+VERSION = "2"  # 2: the headline scores count the observed ground-truth vertices only
 
 
 @dataclass(frozen=True)
@@ -239,38 +239,45 @@ def transfer_to_vertices(source_vertices: np.ndarray, source_values: np.ndarray,
 @dataclass
 class GroundTruthScore:
     """Confusions (ScanNet rules, ``tasks.semantic_metrics``) of a labelled reconstruction on the
-    ground-truth vertices: ``confusion`` counts every scored GT vertex (unreconstructed ones as
-    errors), ``confusion_reconstructed`` those with a reconstructed vertex within the transfer
-    distance; ``reconstructed_share`` is the share of GT vertices that have one."""
+    ground-truth vertices. ``confusion`` (the headline ``miou`` / ``macc``) counts the GT vertices
+    the input frames observed (``tasks.scoring.observed_points``, the rule completeness uses), an
+    unreconstructed one as an error: ScanNet's ground truth covers only surfaces its sensor saw, so
+    a vertex no frame saw cannot be held against the method. ``confusion_all`` counts every GT
+    vertex, ``confusion_reconstructed`` those with a reconstructed vertex within the transfer
+    distance; ``reconstructed_share`` / ``observed_share`` are the shares of GT vertices that have
+    one / were observed."""
 
     confusion: np.ndarray
+    confusion_all: np.ndarray
     confusion_reconstructed: np.ndarray
     reconstructed_share: float
+    observed_share: float
     nearest: Optional[np.ndarray] = None  # per GT vertex, the reconstructed vertex it took its label from (-1 = none)
 
     def metrics(self, prefix: str) -> dict:
-        """``{prefix}miou``, ``{prefix}macc`` and their ``_reconstructed`` variants (None = no
-        class to average)."""
+        """``{prefix}miou``, ``{prefix}macc`` (observed GT vertices) and their ``_all`` and
+        ``_reconstructed`` variants (None = no class to average)."""
         from tasks import semantic_metrics as sm
 
         def number(x):
             return None if x is None or not np.isfinite(x) else float(x)
 
         out = {}
-        for suffix, conf in (("", self.confusion), ("_reconstructed", self.confusion_reconstructed)):
+        for suffix, conf in (("", self.confusion), ("_all", self.confusion_all), ("_reconstructed", self.confusion_reconstructed)):
             out[f"{prefix}miou{suffix}"] = number(sm.miou(conf))
             out[f"{prefix}macc{suffix}"] = number(sm.macc(conf))
         return out
 
 
 def score_on_ground_truth(vertices: np.ndarray, labels: np.ndarray, est_poses: np.ndarray, gt_poses: np.ndarray,
-                          gt_vertices: np.ndarray, gt_labels: np.ndarray,
-                          transfer_distance_m: float) -> Optional[GroundTruthScore]:
+                          gt_vertices: np.ndarray, gt_labels: np.ndarray, transfer_distance_m: float,
+                          observed: Optional[np.ndarray] = None) -> Optional[GroundTruthScore]:
     """Score per-vertex NYU40 ``labels`` of a mesh built with ``est_poses`` on the ground-truth
     mesh: the mesh is brought into the ground truth's frame by the trajectories (as the score step
     does), each GT vertex takes the label of the nearest reconstructed vertex within
-    ``transfer_distance_m`` (else 0, an error under ScanNet rules). None when fewer than 3 frames
-    have both poses (no alignment)."""
+    ``transfer_distance_m`` (else 0, an error under ScanNet rules). ``observed`` (bool per GT
+    vertex, from the score step) picks the vertices of the headline confusion; None counts all.
+    None when fewer than 3 frames have both poses (no alignment)."""
     from tasks import semantic_metrics as sm
     from tasks.camera import transform
     from tasks.scoring import pose_alignment
@@ -285,5 +292,10 @@ def score_on_ground_truth(vertices: np.ndarray, labels: np.ndarray, est_poses: n
     near = nearest_vertex(aligned, gt_vertices, transfer_distance_m)
     pred = np.where(near >= 0, labels[np.maximum(near, 0)], 0) if len(labels) else np.zeros(len(near), np.int64)
     hit = near >= 0
-    return GroundTruthScore(sm.confusion_matrix(gt_labels, pred), sm.confusion_matrix(gt_labels[hit], pred[hit]),
-                            float(hit.mean()) if len(hit) else 0.0, near)
+    seen = np.ones(len(near), bool) if observed is None else np.asarray(observed, bool)
+    if seen.shape != hit.shape:
+        raise ValueError(f"observed has {seen.shape[0]} entries for {hit.shape[0]} ground-truth vertices")
+    everything = sm.confusion_matrix(gt_labels, pred)
+    return GroundTruthScore(sm.confusion_matrix(gt_labels[seen], pred[seen]), everything,
+                            sm.confusion_matrix(gt_labels[hit], pred[hit]), float(hit.mean()) if len(hit) else 0.0,
+                            float(seen.mean()) if len(seen) else 0.0, near)

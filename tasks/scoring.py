@@ -23,7 +23,8 @@ import numpy as np
 from tasks import mesh_metrics, trajectory_metrics
 from tasks.camera import PinholeCamera, transform
 
-VERSION = f"3.m{mesh_metrics.VERSION}"  # with the mesh metrics' version: their samples are part of the result
+VERSION = f"4.m{mesh_metrics.VERSION}"  # with the mesh metrics' version: their samples are part of the result
+# 4: the score step also stores which ground-truth vertices the frames saw (the semantic scores' set)
 
 
 @dataclass
@@ -105,10 +106,7 @@ def score_scene(s: SceneArrays, cfg: dict[str, Any]) -> dict[str, Any]:
             return out
         rec = transform(alignment, s.rec_vertices.astype(np.float64))
         points, _ = mesh_metrics.sample_surface(s.gt_vertices, s.gt_faces, float(cfg["gt_density_per_m2"]), int(cfg["seed"]))
-        idx = np.flatnonzero(gt_known)[:: max(1, int(cfg["visibility_frame_stride"]))]
-        far = float(cfg.get("visibility_max_depth") or np.inf)
-        depths = (np.where(d <= far, d, 0) for d in (s.depth(int(i)) for i in idx))
-        observed = mesh_metrics.observed_mask(points, s.gt_poses[idx], depths, s.camera, float(cfg["visibility_tolerance_m"]))
+        observed = observed_points(points, s, cfg)
         r = mesh_metrics.reconstruction_metrics(
             rec, s.rec_faces, s.gt_vertices, s.gt_faces, points[observed], threshold_m=float(cfg["threshold_m"])
         )
@@ -122,3 +120,20 @@ def score_scene(s: SceneArrays, cfg: dict[str, Any]) -> dict[str, Any]:
             gt_observed_share=float(observed.mean()) if len(observed) else 0.0,
         )
     return out
+
+
+def observed_points(points: np.ndarray, s: SceneArrays, cfg: dict[str, Any]) -> np.ndarray:
+    """Which ground-truth points (N, 3), in the ground truth's frame, the input frames saw: bool (N,).
+
+    The one visibility rule of the scores: every ``visibility_frame_stride``-th frame with a known
+    ground-truth pose, depth beyond ``visibility_max_depth`` dropped (the TSDF does not fuse it),
+    and the depth test of ``mesh_metrics.observed_mask`` at ``visibility_tolerance_m``. Completeness
+    uses it on the surface samples, the semantic scores on the labelled ground-truth vertices
+    (ScanNet's ground truth covers only what its sensor saw). All False without such poses."""
+    gt_known = _finite(s.gt_poses) & s.valid
+    if not gt_known.any():
+        return np.zeros(len(points), bool)
+    idx = np.flatnonzero(gt_known)[:: max(1, int(cfg["visibility_frame_stride"]))]
+    far = float(cfg.get("visibility_max_depth") or np.inf)
+    depths = (np.where(d <= far, d, 0) for d in (s.depth(int(i)) for i in idx))
+    return mesh_metrics.observed_mask(points, s.gt_poses[idx], depths, s.camera, float(cfg["visibility_tolerance_m"]))

@@ -113,3 +113,24 @@ def test_transfer_counts_ground_truth_vertices_far_from_the_reconstruction_as_un
     assert miou(m) == pytest.approx(0.5) and np.nanmax(ious) == pytest.approx(0.5)
     # a larger radius reaches them all
     assert lf.transfer_to_vertices(rec_v, np.array([5, 7]), gt_v, max_distance_m=1.5).tolist() == [5, 5, 7, 7]
+
+
+def test_the_headline_score_counts_the_observed_ground_truth_vertices_and_the_others_stay_under_their_names():
+    """ScanNet's ground truth covers only what its sensor saw: a GT vertex no frame observed is not
+    held against the method in ``miou``; ``miou_all`` still counts it, as an error."""
+    gt_v = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], float)
+    gt_labels = np.array([L["chair"], L["chair"], L["table"], L["table"]])
+    rec_v, rec_labels = np.array([[0.01, 0, 0], [2.02, 0, 0]]), np.array([L["chair"], L["table"]], np.uint16)
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    observed = np.array([True, False, True, False])  # vertices 1 and 3: no frame saw them
+    s = lf.score_on_ground_truth(rec_v, rec_labels, poses, poses, gt_v, gt_labels, 0.05, observed)
+    m = s.metrics("")
+    assert m["miou"] == pytest.approx(1.0) and m["miou_all"] == pytest.approx(0.5)
+    assert m["miou_reconstructed"] == pytest.approx(1.0) and s.observed_share == 0.5
+    # an observed vertex the reconstruction missed is an error in the headline too
+    s = lf.score_on_ground_truth(rec_v, rec_labels, poses, poses, gt_v, gt_labels, 0.05, np.array([True, True, True, False]))
+    assert s.metrics("")["miou"] == pytest.approx(0.75)  # chair 1/2, table 1/1
+    everything = lf.score_on_ground_truth(rec_v, rec_labels, poses, poses, gt_v, gt_labels, 0.05)
+    assert everything.metrics("")["miou"] == everything.metrics("")["miou_all"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="observed has 2 entries for 4"):
+        lf.score_on_ground_truth(rec_v, rec_labels, poses, poses, gt_v, gt_labels, 0.05, np.array([True, False]))
