@@ -44,6 +44,7 @@ import numpy as np  # noqa: E402
 
 from tasks import label_fusion as lf  # noqa: E402
 from tasks.geometric_segmentation import GeometricSegParams, segment_depth  # noqa: E402
+from tasks.mask_agreement import agreement_scores  # noqa: E402
 from tasks.mesh_metrics import observed_mask  # noqa: E402
 from tasks.mask_metrics import ConsistencyParams, ConsistencyTracker, MaskScorer, PredictedInstance, instance_ap  # noqa: E402
 from tasks.segmenter_sim import DEFAULT_STRENGTH, SimulatedParams  # noqa: E402
@@ -105,6 +106,7 @@ def evaluate(scenes, strength, timer, with_3d=True, fusion_modes=("count",), met
     sc = {m: MaskScorer() for m in methods}
     ct = {m: ConsistencyTracker() for m in methods}
     conf3d = defaultdict(list)
+    agree = defaultdict(list)  # method -> per scene (agreeing pairs, pairs)
     ap_scenes = defaultdict(list)
     sim = SimulatedSegmenter(SimulatedParams(seed=0, strength=strength))
     for s in scenes:
@@ -134,6 +136,10 @@ def evaluate(scenes, strength, timer, with_3d=True, fusion_modes=("count",), met
         if not with_3d:
             continue
         gt, V, obs = s["gt"], s["mesh"].vertices, s["obs"]
+        # the ground-truth-free consistency (what a run reports on real frames), beside the GT one
+        views = ((k[3], k[4], {m: preds[m][j][0] for m in methods}) for j, k in enumerate(kfs))
+        for m, a in agreement_scores(V, views, cam).items():
+            agree[m].append((a.agreement * a.pairs, a.pairs) if a.pairs else (0.0, 0))
         for m in methods_3d:
             for mode in fusion_modes:
                 fp = lf.FusionParams(mode=mode)
@@ -150,6 +156,9 @@ def evaluate(scenes, strength, timer, with_3d=True, fusion_modes=("count",), met
         r = sc[m].scores()
         c = ct[m].result()
         r.update(consistency=c.consistency, switches=c.mean_switches, instances=c.num_instances)
+        if agree.get(m):
+            pairs = sum(n for _, n in agree[m])
+            r["agreement"] = sum(a for a, _ in agree[m]) / pairs if pairs else None
         for mode in fusion_modes:
             if conf3d.get((m, mode)):
                 r[f"miou3d_{mode}"] = miou(sum_confusions(conf3d[(m, mode)]))
@@ -306,7 +315,7 @@ def main() -> None:
     print(f"\nAt the default strength {default} (2D pooled over {nkf} keyframes; %):")
     head = f"{'masks':<10}{'mIoU':>7}{'cover':>7}{'pixAcc':>7}{'consist':>8}{'switch':>7}{'inst':>5}"
     if with_3d:
-        head += f"{'3D mIoU':>8}{'(bayes)':>8}{'AP50':>6}{'AP25':>6}"
+        head += f"{'3D mIoU':>8}{'(bayes)':>8}{'AP50':>6}{'AP25':>6}{'agree':>7}"
     print(head)
     for m in ALL:
         r = res[m]
@@ -314,7 +323,7 @@ def main() -> None:
                 f"{fmt(r['consistency']):>8}{fmt(r['switches'], False):>7}{r['instances']:>5}")
         if with_3d:
             line += (f"{fmt(r.get('miou3d_count')):>8}{fmt(r.get('miou3d_bayes')):>8}"
-                     f"{fmt(r.get('ap50')):>6}{fmt(r.get('ap25')):>6}")
+                     f"{fmt(r.get('ap50')):>6}{fmt(r.get('ap25')):>6}{fmt(r.get('agreement')):>7}")
         print(line)
     gain = {m: 100 * (res[m]["miou"] - res["raw"]["miou"]) for m in ("online", "final")}
     print(f"target: propagated - raw >= +10.0 2D mIoU points and consistency >= 95.0: "
@@ -329,10 +338,11 @@ def main() -> None:
     for s in args.strengths:  # 3D from raw, filtered and the final propagated masks only (vote counting)
         curve[s] = res if s == default else evaluate(scenes, s, Timer(), with_3d=with_3d, methods=METHODS, prop=prop,
                                                         fusion_modes=("count",) if with_3d else (), methods_3d=CURVE_3D)
-    print("\nStrength sweep (2D mIoU % / consistency %):")
-    print(f"{'strength':<9}" + "".join(f"{m:>16}" for m in METHODS))
+    print("\nStrength sweep (2D mIoU % / GT consistency % / ground-truth-free agreement %):")
+    print(f"{'strength':<9}" + "".join(f"{m:>22}" for m in METHODS))
     for s, r in curve.items():
-        print(f"{s:<9.2f}" + "".join(f"{fmt(r[m]['miou']):>8}/{fmt(r[m]['consistency']):>7}" for m in METHODS))
+        print(f"{s:<9.2f}" + "".join(f"{fmt(r[m]['miou']):>8}/{fmt(r[m]['consistency']):>6}/{fmt(r[m].get('agreement')):>6}"
+                                     for m in METHODS))  # fmt: skip
     if with_3d:
         print("\nStrength sweep, 3D label-fusion mIoU % (vote counting, observed GT vertices):")
         print(f"{'strength':<9}" + "".join(f"{m:>10}" for m in CURVE_3D))
@@ -348,9 +358,12 @@ def main() -> None:
         xs = list(curve)
         for m in METHODS:
             axes[0].plot(xs, [100 * curve[s][m]["miou"] for s in xs], marker="o", label=m)
-            axes[1].plot(xs, [100 * curve[s][m]["consistency"] for s in xs], marker="o", label=m)
+            line = axes[1].plot(xs, [100 * curve[s][m]["consistency"] for s in xs], marker="o", label=m)[0]
+            if with_3d:  # dashed: the ground-truth-free agreement of the same masks
+                axes[1].plot(xs, [100 * (curve[s][m].get("agreement") or np.nan) for s in xs], ls="--", color=line.get_color())
         axes[0].set(xlabel="simulator strength", ylabel="2D mIoU (%)", title="2D mIoU (ScanNet rules)")
-        axes[1].set(xlabel="simulator strength", ylabel="consistency (%)", title="cross-view consistency")
+        axes[1].set(xlabel="simulator strength", ylabel="consistency (%)",
+                    title="cross-view consistency (solid: GT, dashed: GT-free agreement)")
         if with_3d:
             for m in CURVE_3D:
                 axes[2].plot(xs, [100 * curve[s][m]["miou3d_count"] for s in xs], marker="o", label=m)

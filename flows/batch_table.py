@@ -16,7 +16,7 @@ if TYPE_CHECKING:
 
 # metrics.json keys that are not per-scene scalars (they go to their own columns or nowhere).
 _NOT_METRICS = {"dataset", "scene", "timings_s", "fps", "steps", "provenance", "skipped_frame_reasons", "semantic_steps",
-                "network_steps"}
+                "network_steps", "skipped_steps"}
 
 
 def scene_row(job: SceneJob, metrics: dict | None, error: str | None, read_back: bool) -> dict:

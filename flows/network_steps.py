@@ -39,7 +39,7 @@ import torch
 import zarr
 from omegaconf import DictConfig, OmegaConf
 
-from flows.semantic_steps import read_segmentation
+from flows.semantic_steps import read_segmentation, score_vertex_labels
 from flows.steps import SceneContext, Step, read_camera
 from flows.store import ArtifactWriter
 from tasks import label_fusion, semantic_metrics
@@ -252,15 +252,14 @@ def compute_decode(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artif
 
 
 def compute_net_score(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
-    fr, po, ts, dec = inputs["frames"], inputs["poses"], inputs["tsdf"], inputs["decode"]
+    dec = inputs["decode"]
     labels = dec["vertex_labels"][:]
     metrics: dict = {"network": dec.attrs["network"], "network_labelled_vertex_share": float((labels > 0).mean())}
-    scored = (label_fusion.score_on_ground_truth(ts["vertices"][:], labels, po["poses"][:], fr["gt_poses"][:], fr["gt_vertices"][:],
-                                                 fr["gt_vertex_labels"][:], float(ctx.cfg.network.transfer_distance_m))
-              if "gt_vertex_labels" in fr else None)  # fmt: skip
+    scored = score_vertex_labels(labels, inputs, float(ctx.cfg.network.transfer_distance_m))
     if scored is not None:
         metrics.update(scored.metrics(""))
         w.put("gt_confusion", scored.confusion)
+        w.put("gt_confusion_all", scored.confusion_all)
     w.attrs["metrics"] = metrics
 
 
@@ -294,7 +293,7 @@ DOT = NetworkStep("dot", _weights_version, (), ("net_inputs", "projection"), com
 DECODE = NetworkStep("decode", _weights_version, (), ("net_inputs", "dot"), compute_decode)
 DECODE_3D = NetworkStep("decode", _weights_version, (), ("net_inputs",), compute_decode)
 NET_SCORE = NetworkStep("net_score", lambda cfg: f"{VERSION}.{label_fusion.VERSION}.{semantic_metrics.VERSION}",
-                        ("network.transfer_distance_m",), (*_SCENE, "decode"), compute_net_score)  # fmt: skip
+                        ("network.transfer_distance_m",), (*_SCENE, "score", "decode"), compute_net_score)  # fmt: skip
 NETWORK_STEP_NAMES = ("net_inputs", "pyramid", "projection", "dot", "decode", "net_score")
 
 

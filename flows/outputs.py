@@ -91,9 +91,11 @@ def _fps(po, ts) -> dict:
 
 
 def write_run_outputs(
-    ctx: SceneContext, refs: Mapping[str, ArtifactRef], outcomes: Mapping[str, StepOutcome], output_dir: str, started: float
+    ctx: SceneContext, refs: Mapping[str, ArtifactRef], outcomes: Mapping[str, StepOutcome], output_dir: str, started: float,
+    skipped: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
-    """Write the run's files; ``started`` (a perf_counter value) dates the run for ``wall_seconds``."""
+    """Write the run's files; ``started`` (a perf_counter value) dates the run for ``wall_seconds``;
+    ``skipped`` names the steps that did not run and why (``skipped_steps`` in metrics.json)."""
     store = ctx.store
     fr, po, ts, sc = (store.open(refs[k]) for k in ("frames", "poses", "tsdf", "score"))
     os.makedirs(output_dir, exist_ok=True)
@@ -122,9 +124,9 @@ def write_run_outputs(
         "tsdf_integrated_frames": int(ts.attrs["num_integrated"]),
         "mesh_vertices": int(ts["vertices"].shape[0]),
         **dict(sc.attrs["metrics"]),
-        **(dict(store.open(refs["mask_score"]).attrs["metrics"]) if "mask_score" in refs else {"semantic_steps": _semantic_not_scored(refs)}),
-        **(dict(store.open(refs["labels"]).attrs["metrics"]) if "labels" in refs else {}),
-        **(dict(store.open(refs["net_score"]).attrs["metrics"]) if "net_score" in refs else {"network_steps": _network_not_run(ctx.cfg)}),
+        **_step_metrics(store, refs, ("mask_agreement", "mask_score", "labels", "net_score")),
+        **(_network_labels(store.open(refs["decode"])) if "decode" in refs and "net_score" not in refs else {}),
+        "skipped_steps": dict(skipped or {}),
         "timings_s": {k: round(o.seconds, 3) for k, o in outcomes.items()},
         "fps": _fps(po, ts),
         "steps": {
@@ -159,16 +161,19 @@ def _write_per_class_table(store, refs: Mapping[str, ArtifactRef], output_dir: s
         _atomic_write(os.path.join(output_dir, "per_class.csv"), lambda tmp: write_table2_csv(tmp, rows))
 
 
-def _semantic_not_scored(refs: Mapping[str, ArtifactRef]) -> str:
-    if "masks" in refs:
-        return "2D scores not computed (the frames have no 2D labels)"
-    return "not run (no 2D labels for the oracle/simulated segmenter, or segmenter=none)"
+def _step_metrics(store, refs: Mapping[str, ArtifactRef], steps) -> dict[str, Any]:
+    """The ``metrics`` attrs of those of ``steps`` that ran, merged in that order."""
+    out: dict[str, Any] = {}
+    for step in steps:
+        if step in refs:
+            out.update(store.open(refs[step]).attrs.get("metrics", {}))
+    return out
 
 
-def _network_not_run(cfg) -> str:
-    if OmegaConf.select(cfg, "network.checkpoint") is None:
-        return "not run (network.checkpoint=null)"
-    return "not run (it needs the semantic steps' masks)"
+def _network_labels(decode) -> dict[str, Any]:
+    """What is known of the network's labels without ground truth to score them on."""
+    labels = decode["vertex_labels"][:]
+    return {"network": decode.attrs["network"], "network_labelled_vertex_share": float((labels > 0).mean()) if len(labels) else 0.0}
 
 
 def _write_vertex_labels(labels: np.ndarray, ts, output_dir: str, suffix: str) -> None:

@@ -76,24 +76,47 @@ def reconstruct(cfg: DictConfig, output_dir: str, step_runner: StepRunner = _dir
         outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
         outcomes[step.name], refs[step.name] = outcome, outcome.ref
     ctx.pending.clear()  # a live TSDF volume that the tsdf step did not need (it was cached)
-    # The 2D semantic steps need a segmenter; the oracle and simulated ones are built from the
-    # dataset's 2D labels, so without labels (or with segmenter=none) they are not run. The model
-    # segmenter needs none; only the 2D scores (mask_score) do.
-    has_labels = bool(ctx.store.open(refs["frames"]).attrs["has_labels"])
-    backend = str(cfg.segmenter.backend)
-    if backend != "none" and (has_labels or backend not in segmenters.NEEDS_GROUND_TRUTH):
+    frames = ctx.store.open(refs["frames"])
+    skipped: dict[str, str] = {}  # step (or group) -> why it did not run, one console line each
+    semantic_reason = semantic_skip_reason(cfg, bool(frames.attrs["has_labels"]), ctx)
+    if semantic_reason is None:
         for step in SEMANTIC_STEPS:
-            if step.name == "mask_score" and not has_labels:
+            if step.name == "mask_score" and not frames.attrs["has_labels"]:
+                skipped[step.name] = ("the frames have no 2D labels to score the masks against; their cross-view "
+                                      "agreement (mask_agreement_*) needs none")  # fmt: skip
                 continue
             outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
             outcomes[step.name], refs[step.name] = outcome, outcome.ref
-    # The network reads the semantic steps' masks (and the GT labels for network.masks=oracle).
-    if "masks" in refs:
+    else:
+        skipped["segment, masks, labels, mask_agreement"] = semantic_reason
+    if not net_steps:
+        skipped["network"] = "network.checkpoint=null"
+    elif str(cfg.network.masks) == "oracle" and not frames.attrs["has_labels"]:
+        skipped["network"] = f"network.masks=oracle reads the frames' 2D labels and {ctx.dataset}/{ctx.scene} has none"
+    elif "masks" not in refs:
+        skipped["network"] = f"it reads the semantic steps' masks, which did not run ({semantic_reason})"
+    else:
         for step in net_steps:
+            if step.name == "net_score" and "gt_vertex_labels" not in frames:
+                skipped[step.name] = f"{ctx.dataset}/{ctx.scene} has no labelled ground-truth mesh to score the network's labels on"
+                continue
             outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
             outcomes[step.name], refs[step.name] = outcome, outcome.ref
-    metrics = outputs.write_run_outputs(ctx, refs, outcomes, output_dir, started=t0)
+    metrics = outputs.write_run_outputs(ctx, refs, outcomes, output_dir, started=t0, skipped=skipped)
     return RunResult(output_dir, metrics, outcomes)
+
+
+def semantic_skip_reason(cfg: DictConfig, has_labels: bool, ctx: SceneContext) -> str | None:
+    """Why the 2D semantic steps do not run for this config and scene (None: they run). The
+    ``oracle`` and ``simulated`` segmenters are built from the frames' 2D labels, which real RGB-D
+    sequences do not have; the ``model`` segmenter needs none."""
+    backend = str(cfg.segmenter.backend)
+    if backend == "none":
+        return "segmenter=none"
+    if backend in segmenters.NEEDS_GROUND_TRUTH and not has_labels:
+        return (f"segmenter={backend} is built from 2D labels and {ctx.dataset}/{ctx.scene} has none; "
+                "use segmenter=model segmenter.path=<a YOLO-seg .onnx>")
+    return None
 
 
 def _prefect_runner() -> StepRunner:
@@ -149,13 +172,14 @@ def run_scene(cfg: DictConfig, output_dir: str) -> dict[str, Any]:
 
 def summary_lines(metrics: dict[str, Any], output_dir: str) -> list[str]:
     keys = ("num_frames", "num_keyframes", "tracking_lost_frames", "ate_rmse_m", "ate_vs_reference_rmse_m",
-            "recon_accuracy_m", "recon_completeness_m", "recon_fscore", "miou", "macc", "labelfusion_miou")  # fmt: skip
+            "recon_accuracy_m", "recon_completeness_m", "recon_fscore", "mask_agreement_raw", "mask_agreement_consistent",
+            "miou", "macc", "labelfusion_miou")  # fmt: skip
     shown = {k: metrics[k] for k in keys if metrics.get(k) is not None}
     steps = ", ".join(f"{k}={'cached' if v['cached'] else 'computed'}" for k, v in metrics["steps"].items())
     fps = ", ".join(f"{k}={v:.1f}" for k, v in metrics.get("fps", {}).items() if v)
     return [
         "metrics: " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in shown.items()}),
-        *([f"network: {metrics['network_steps']}"] if "network_steps" in metrics else []),
+        *(f"not run: {name}: {why}" for name, why in metrics.get("skipped_steps", {}).items()),
         f"steps: {steps}" + (f"; fps: {fps}" if fps else ""),
         f"outputs: {output_dir}",
     ]

@@ -1,7 +1,8 @@
 """The cached 2D semantic steps: ``segment`` (R_rgb, R_p per keyframe) and ``masks`` (R_d, R* and
 propagation through the sparse semantic object map), plus ``mask_score`` (2D scores against the
-dataset's labels). They run when the frames carry 2D labels (the ``oracle`` and ``simulated``
-segmenters are built from them); the label-fusion mesh and the network come next.
+dataset's labels, where it has them), ``labels`` (label fusion onto the TSDF mesh) and
+``mask_agreement`` (the masks' cross-view consistency, which needs no ground truth). The ``oracle``
+and ``simulated`` segmenters are built from the frames' 2D labels; the ``model`` one needs none.
 
 Per-keyframe detection tables (K_i + 1 classes and scores) are stored flat with offsets, so the
 artifact stays a handful of Zarr arrays.
@@ -18,13 +19,17 @@ from omegaconf import OmegaConf
 from flows.steps import SceneContext, Step, read_camera
 from flows.store import ArtifactWriter
 from tasks import geometric_segmentation as geoseg
-from tasks import label_fusion, mask_metrics, segmenter_sim, segmenters, semantic_map, semantic_objects
+from tasks import label_fusion, mask_agreement, mask_metrics, segmenter_sim, segmenters, semantic_map, semantic_objects
 from tasks.semantic_objects import PropagationParams
 from tasks.sequence import Frame
 
 
 def _keyframe(fr: zarr.Group, i: int) -> Frame:
-    return Frame(int(i), float(fr["timestamps"][i]), fr["color"][i], fr["depth"][i], None, fr["labels"][i], fr["instances"][i])
+    """Keyframe ``i`` as the segmenter sees it: colour and depth, and the 2D labels only where the
+    dataset has them (real RGB-D sequences do not; the ``model`` segmenter needs none)."""
+    labels = fr["labels"][i] if "labels" in fr else None
+    instances = fr["instances"][i] if "instances" in fr else None
+    return Frame(int(i), float(fr["timestamps"][i]), fr["color"][i], fr["depth"][i], None, labels, instances)
 
 
 def compute_segment(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
@@ -112,6 +117,40 @@ def compute_mask_score(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: A
     w.attrs["metrics"] = out
 
 
+def compute_mask_agreement(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
+    """The masks' consistency without ground truth (``tasks.mask_agreement``): raw R_rgb, R* and
+    the consistent masks read at the TSDF mesh's vertices in every keyframe, with label fusion's
+    visibility test; label switches per 3D object use label fusion's instances."""
+    fr, po, ts, sg, ms, lb = (inputs[k] for k in ("frames", "poses", "tsdf", "segment", "masks", "labels"))
+    poses = po["poses"][:]
+    f = OmegaConf.to_container(ctx.cfg.fusion, resolve=True)
+    f.pop("transfer_distance_m")
+
+    def keyframes():
+        for k, i in enumerate(sg["keyframes"][:]):
+            maps = {"raw": read_segmentation(sg, k).label_map(), "filtered": ms["filtered_labels"][k], "consistent": ms["labels"][k]}
+            yield fr["depth"][i], poses[i], maps
+
+    scores = mask_agreement.agreement_scores(ts["vertices"][:], keyframes(), read_camera(fr), label_fusion.FusionParams(**f),
+                                             objects=lb["vertex_instances"][:])  # fmt: skip
+    metrics: dict = {}
+    for name, sc in scores.items():
+        metrics.update(sc.metrics(name))
+    metrics["mask_agreement_vertices"] = scores["consistent"].vertices if scores else 0
+    w.attrs["metrics"] = metrics
+
+
+def score_vertex_labels(labels: np.ndarray, inputs: Mapping[str, zarr.Group], transfer_m: float):
+    """Per-TSDF-vertex ``labels`` scored on the dataset's labelled ground-truth mesh (None without
+    one): the headline confusion over the GT vertices the score step found observed."""
+    fr, po, ts, sc = inputs["frames"], inputs["poses"], inputs["tsdf"], inputs["score"]
+    if "gt_vertex_labels" not in fr:
+        return None
+    observed = sc["gt_vertex_observed"][:] if "gt_vertex_observed" in sc else None
+    return label_fusion.score_on_ground_truth(ts["vertices"][:], labels, po["poses"][:], fr["gt_poses"][:], fr["gt_vertices"][:],
+                                              fr["gt_vertex_labels"][:], transfer_m, observed)  # fmt: skip
+
+
 def _number(x) -> float | None:
     return None if x is None or not np.isfinite(x) else float(x)
 
@@ -132,12 +171,12 @@ def compute_labels(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artif
     metrics: dict = {"labelled_vertex_share": float((fused.labels > 0).mean()) if len(fused.labels) else 0.0}
     # The mesh lives in the tracker's frame: score_on_ground_truth aligns it as the score step does;
     # a short sequence reconstructs part of the room, hence the *_reconstructed variants too.
-    scored = (label_fusion.score_on_ground_truth(vertices, fused.labels, poses, fr["gt_poses"][:], fr["gt_vertices"][:],
-                                                 fr["gt_vertex_labels"][:], transfer_m)
-              if "gt_vertex_labels" in fr else None)  # fmt: skip
+    scored = score_vertex_labels(fused.labels, inputs, transfer_m)
     if scored is not None:
-        metrics.update(scored.metrics("labelfusion_"), gt_vertices_reconstructed_share=scored.reconstructed_share)
+        metrics.update(scored.metrics("labelfusion_"), gt_vertices_reconstructed_share=scored.reconstructed_share,
+                       gt_vertices_observed_share=scored.observed_share)
         w.put("gt_confusion", scored.confusion)
+        w.put("gt_confusion_all", scored.confusion_all)
         if "gt_vertex_instances" in fr:  # ScanNet instance-benchmark AP of the fused instances on the GT vertices
             preds = mask_metrics.transferred_instances(scored.nearest, fused.instances, fused.instance_table)
             ap = mask_metrics.instance_ap([(fr["gt_vertex_labels"][:], fr["gt_vertex_instances"][:], preds)])
@@ -152,6 +191,8 @@ SEMANTIC_STEPS = (
     Step("masks", f"{semantic_map.VERSION}.{semantic_objects.VERSION}.{geoseg.VERSION}", ("masks",),
          ("frames", "poses", "segment"), compute_masks),  # fmt: skip
     Step("mask_score", mask_metrics.VERSION, (), ("frames", "segment", "masks"), compute_mask_score),
-    Step("labels", f"{label_fusion.VERSION}.{mask_metrics.VERSION}", ("fusion",), ("frames", "poses", "tsdf", "masks"),
-         compute_labels),  # fmt: skip
+    Step("labels", f"{label_fusion.VERSION}.{mask_metrics.VERSION}", ("fusion",),
+         ("frames", "poses", "tsdf", "score", "masks"), compute_labels),  # fmt: skip
+    Step("mask_agreement", f"{mask_agreement.VERSION}.{label_fusion.VERSION}", ("fusion",),
+         ("frames", "poses", "tsdf", "segment", "masks", "labels"), compute_mask_agreement),  # fmt: skip
 )

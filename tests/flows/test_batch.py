@@ -75,7 +75,7 @@ def test_a_scene_whose_artifact_was_deleted_is_rerun_and_only_the_missing_steps_
     assert row["status"] == "ok" and row["read_back"] is False
     cached = {k[len("cached_"):]: v for k, v in row.items() if k.startswith("cached_")}
     assert cached == {"frames": True, "poses": True, "tsdf": False, "score": False, "segment": True, "masks": True,
-                      "mask_score": True, "labels": False}  # fmt: skip
+                      "mask_score": True, "labels": False, "mask_agreement": False}  # fmt: skip
 
 
 def test_scenes_come_from_a_list_file_a_split_or_synthetic_seeds(tmp_path):

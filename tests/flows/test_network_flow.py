@@ -14,7 +14,7 @@ from tasks.nn.network_config import network_config
 from tasks.nn.sp_block import SemanticReconNet
 from tests.flows.conftest import SMALL
 
-GEOMETRY_AND_SEMANTIC = ("frames", "poses", "tsdf", "score", "segment", "masks", "mask_score", "labels")
+GEOMETRY_AND_SEMANTIC = ("frames", "poses", "tsdf", "score", "segment", "masks", "mask_score", "labels", "mask_agreement")
 NETWORK_2D = ("net_inputs", "pyramid", "projection", "dot", "decode", "net_score")
 
 
@@ -73,9 +73,9 @@ def test_the_networks_labels_are_the_final_output_and_label_fusions_the_baseline
     np.testing.assert_array_equal(read_labels_txt(out / "labels_labelfusion.txt"), fusion)
     for name in ("semantic_mesh.ply", "semantic_mesh_labelfusion.ply", "instances.json"):
         assert (out / name).stat().st_size > 0, name
-    for key in ("miou", "macc", "miou_reconstructed", "macc_reconstructed", "labelfusion_miou"):
+    for key in ("miou", "macc", "miou_all", "macc_all", "miou_reconstructed", "macc_reconstructed", "labelfusion_miou"):
         assert 0 <= m[key] <= 1, key
-    assert "network_steps" not in m
+    assert "network" not in m["skipped_steps"]
     assert any('"miou"' in line and '"labelfusion_miou"' in line for line in summary_lines(m, str(out)))
 
 
@@ -110,8 +110,8 @@ def test_a_3d_only_checkpoint_skips_the_2d_stages(scene):
 def test_without_a_checkpoint_the_network_does_not_run_and_the_summary_says_so(scene):
     m = reconstruct(scene["cfg"](checkpoint="null"), str(scene["root"] / "none")).metrics
     assert not set(NETWORK_2D) & set(m["steps"]) and computed(m) == set()
-    assert m["network_steps"] == "not run (network.checkpoint=null)"
-    assert "network: not run (network.checkpoint=null)" in summary_lines(m, "x")
+    assert m["skipped_steps"]["network"] == "network.checkpoint=null"
+    assert "not run: network: network.checkpoint=null" in summary_lines(m, "x")
     assert (scene["root"] / "none" / "labels.txt").exists()  # label fusion's, as before
 
 

@@ -36,7 +36,7 @@ def test_changing_the_voxel_size_recomputes_tsdf_and_score_but_not_the_poses(sma
     b = reconstruct(small_cfg("tsdf.voxel_size=0.04"), str(tmp_path / "b")).metrics
     assert {k: v["cached"] for k, v in b["steps"].items()} == {
         "frames": True, "poses": True, "tsdf": False, "score": False, "segment": True, "masks": True, "mask_score": True,
-        "labels": False,
+        "labels": False, "mask_agreement": False,
     }  # fmt: skip
     assert a["steps"]["poses"]["uri"] == b["steps"]["poses"]["uri"]
     assert a["steps"]["tsdf"]["uri"] != b["steps"]["tsdf"]["uri"]
@@ -81,7 +81,7 @@ def test_the_store_lists_what_the_run_produced(small_cfg, tmp_path):
     cfg = small_cfg()
     reconstruct(cfg, str(tmp_path / "run"))
     store = ArtifactStore(cfg.paths.store)
-    steps = ["frames", "poses", "tsdf", "score", "segment", "masks", "mask_score", "labels"]
+    steps = ["frames", "poses", "tsdf", "score", "segment", "masks", "mask_score", "labels", "mask_agreement"]
     assert [r.step for r in store.list(dataset="synthetic", scene="room0000")] == sorted(steps)
 
 
@@ -91,7 +91,7 @@ def test_a_mask_threshold_sweep_recomputes_only_the_masks_and_their_scores(small
     b = reconstruct(small_cfg(*kf, "masks.t_iou=0.3"), str(tmp_path / "b")).metrics
     computed = {k for k, v in b["steps"].items() if not v["cached"]}
     # mask_score is reused too when the new masks come out byte-identical (content digests)
-    assert "masks" in computed and computed <= {"masks", "mask_score", "labels"}
+    assert "masks" in computed and computed <= {"masks", "mask_score", "labels", "mask_agreement"}
     assert b["mask_keyframes"] == 4
     for key in ("mask_miou_raw", "mask_miou_filtered", "mask_miou_consistent", "mask_coverage_consistent"):
         assert 0 <= b[key] <= 1
@@ -100,7 +100,8 @@ def test_a_mask_threshold_sweep_recomputes_only_the_masks_and_their_scores(small
 
 def test_without_2d_labels_or_with_segmenter_none_the_semantic_steps_do_not_run(small_cfg, tmp_path):
     m = reconstruct(small_cfg("segmenter=none"), str(tmp_path / "a")).metrics
-    assert "masks" not in m["steps"] and m["semantic_steps"].startswith("not run")
+    assert "masks" not in m["steps"]
+    assert m["skipped_steps"]["segment, masks, labels, mask_agreement"] == "segmenter=none"
 
 
 def test_the_open3d_odometry_tracker_runs_in_the_flow_under_its_own_key(small_cfg, tmp_path):

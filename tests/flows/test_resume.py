@@ -45,7 +45,7 @@ def test_sigkill_in_the_middle_of_the_tsdf_step_then_rerun(tmp_path, small_cfg):
     resumed = reconstruct(small_cfg(), str(tmp_path / "resumed")).metrics
     cached = {k: v["cached"] for k, v in resumed["steps"].items()}
     assert cached == {"frames": True, "poses": True, "tsdf": False, "score": False, "segment": False, "masks": False, "mask_score": False,
-                      "labels": False}
+                      "labels": False, "mask_agreement": False}
     assert not glob.glob(str(store_dir / "synthetic/room0000/tsdf/*.partial-*"))  # replaced, not kept
 
     clean = reconstruct(small_cfg(f"paths.store={tmp_path / 'clean'}"), str(tmp_path / "clean_out")).metrics
