@@ -26,10 +26,10 @@ fsspec URL (``s3://bucket/semrecon``, ``memory://...``).
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
-import errno
 import os
 import posixpath
 import shutil
