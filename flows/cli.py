@@ -23,10 +23,25 @@ commands:
 """
 
 
+def _check(cfg: DictConfig, config_name: str, command: str) -> None:
+    """The whole config validated before any work (``flows.validation``); on a problem, a short
+    message naming each option on stderr and exit status 2, no traceback."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from flows.validation import ConfigError, validate
+
+    try:
+        validate(cfg, config_name, list(HydraConfig.get().overrides.task))
+    except ConfigError as e:
+        print(e.report(command), file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+
+
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="config")
 def run_app(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    _check(cfg, "config", "run")
     from flows.reconstruct import run_scene, summary_lines
 
     out = HydraConfig.get().runtime.output_dir
@@ -39,6 +54,7 @@ def run_app(cfg: DictConfig) -> None:
 def score_app(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    _check(cfg, "score", "score")
     from flows.score_external import score_external
 
     out = HydraConfig.get().runtime.output_dir
@@ -50,6 +66,7 @@ def score_app(cfg: DictConfig) -> None:
 def train_app(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    _check(cfg, "train", "train")
     from flows.train import run_training, summary_lines
 
     for line in summary_lines(run_training(cfg, HydraConfig.get().runtime.output_dir)):
@@ -58,6 +75,7 @@ def train_app(cfg: DictConfig) -> None:
 
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="batch")
 def batch_app(cfg: DictConfig) -> None:
+    _check(cfg, "batch", "batch")
     from flows.batch import run_batch, summary_lines
 
     for line in summary_lines(run_batch(cfg)):
