@@ -304,7 +304,9 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
             w.attrs.update(relocalised_frames=int(res.relocalised.sum()), loop_closures=len(res.loops),
                            tracker_keyframes=[int(k) for k in res.keyframes])
         w.put("fitness", res.fitness.astype(np.float32))
-        w.put("frame_seconds", res.seconds.astype(np.float32))
+        # Per-frame times differ from run to run for the same poses: beside the content, never in
+        # its digest (a recomputed pose step with the same poses keeps every downstream key).
+        w.timings["frame_seconds"] = [round(float(s), 6) for s in res.seconds]
     else:
         raise ValueError(f"tracker.method must be one of {sorted(_TRACKERS) + ['groundtruth', 'file']}, got {tcfg.method!r}")
     seconds = tracking_seconds if tcfg.method in _TRACKERS else time.perf_counter() - t0
