@@ -45,6 +45,7 @@ from flows import config as _config  # noqa: F401  (registers the resolvers)
 from flows import datasets
 from flows.batch_table import aggregate_rows, scene_row, summary_lines, write_tables  # noqa: F401 (summary_lines: the CLI)
 from flows.store import ArtifactStore
+from flows.store_names import scene_folder
 
 log = logging.getLogger("semrecon")
 
@@ -115,7 +116,7 @@ def scene_jobs(cfg: DictConfig, folder: str) -> list[SceneJob]:
         extra = overrides.get(scene) or []
         if extra:
             scene_cfg = OmegaConf.to_container(OmegaConf.merge(scene_cfg, OmegaConf.from_dotlist(list(extra))), resolve=True)
-        jobs.append(SceneJob(scene, scene_cfg, os.path.join(folder, "scenes", scene)))
+        jobs.append(SceneJob(scene, scene_cfg, os.path.join(folder, "scenes", scene_folder(scene))))
     if len({j.scene for j in jobs}) != len(jobs):
         raise ValueError(f"batch: scene names repeat: {[j.scene for j in jobs]}")
     return jobs

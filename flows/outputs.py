@@ -117,6 +117,7 @@ def write_run_outputs(
         "skipped_frames": len(fr.attrs["skipped_frames"]),
         "skipped_frame_reasons": fr.attrs["skipped_frames"],
         "invalid_gt_poses": len(fr.attrs["invalid_gt_poses"]),
+        **({"gt_pose_correction_max": fr.attrs["pose_correction_max"]} if "pose_correction_max" in fr.attrs else {}),
         "tracked_frames": int(po.attrs["tracked_frames"]),
         "tracking_lost_frames": int(po.attrs["lost_frames"]),
         "tracking_relocalised_frames": int(po.attrs.get("relocalised_frames", 0)),

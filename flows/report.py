@@ -20,7 +20,8 @@ import numpy as np
 from tasks.labels import colorize
 
 HEADLINE = ("ate_rmse_m", "recon_accuracy_m", "recon_completeness_m", "recon_fscore", "mask_miou_raw", "mask_miou_consistent",
-            "mask_consistency", "labelfusion_miou", "labelfusion_macc", "miou", "macc")  # fmt: skip
+            "mask_consistency", "mask_agreement_raw", "mask_agreement_filtered", "mask_agreement_consistent",
+            "labelfusion_miou", "labelfusion_macc", "miou", "macc")  # fmt: skip
 
 
 # -- pictures ---------------------------------------------------------------------------------------
@@ -179,6 +180,8 @@ def write_run_report(store, refs: Mapping[str, Any], metrics: Mapping[str, Any],
     ]
     if masks:
         sections.append(("Keyframes: colour | raw masks | consistent masks (NYU40 palette)", _images(output_dir, masks)))
+    if metrics.get("skipped_steps"):
+        sections.append(("Not run", html_table([{"step": k, "why": v} for k, v in metrics["skipped_steps"].items()])))
     files = [f for f in ("mesh.ply", "semantic_mesh.ply", "trajectory.txt", "labels.txt", "instances.json", "metrics.json")
              if os.path.exists(os.path.join(output_dir, f))]  # fmt: skip
     sections.append(("Files", " ".join(f"<a href='{f}'>{f}</a>" for f in files)))

@@ -244,6 +244,9 @@ def compute_frames(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artif
         skipped_frames=skipped,
         invalid_gt_poses=invalid_gt,
     )
+    # What a reader recorded about its files (7-Scenes: pose_correction_max), spread so that the
+    # datasets without any keep their frames digests.
+    w.attrs.update(seq.attrs)
 
 
 def read_camera(frames: zarr.Group) -> PinholeCamera:

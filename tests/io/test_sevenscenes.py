@@ -119,3 +119,20 @@ def test_a_pose_far_from_rigid_fails_only_its_own_frame_frame_0_included(tmp_pat
     with pytest.raises(ValueError, match=r"frame 0.*frame-000000\.pose\.txt: pose is not rigid.*off by 0\.1,"):
         seq[0]
     assert seq[1].pose is not None and seq.attrs["pose_correction_max"] < 1e-5
+
+
+def test_the_largest_pose_correction_reaches_metrics_json(tmp_path, write):
+    from flows.config import compose
+    from flows.reconstruct import reconstruct
+
+    d = _seq(tmp_path / "data", write)
+    for i in range(3):
+        (d / f"frame-{i:06d}.pose.txt").write_text(
+            "\n".join("\t".join(f"{v:.7e}" for v in row) for row in _official_like(write.pose(0.01 * i, -0.2, 0.3, yaw_deg=3 * i))))
+    intr = "{" + ",".join(f"{k}:{v}" for k, v in K_SMALL.items()) + "}"
+    cfg = compose(["dataset=sevenscenes", f"dataset.root={tmp_path / 'data'}", "dataset.scene=chess/seq-01",
+                   f"+dataset.intrinsics={intr}", "tracker=groundtruth", "segmenter=none", "network.checkpoint=null",
+                   "runner.orchestrator=none", "runner.progress=false", "runner.report=false",
+                   f"paths.store={tmp_path / 'store'}", f"paths.outputs={tmp_path / 'out'}"])  # fmt: skip
+    m = reconstruct(cfg, str(tmp_path / "out")).metrics
+    assert m["gt_pose_correction_max"] == pytest.approx(2e-4, abs=2e-6)
