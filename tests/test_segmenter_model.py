@@ -150,7 +150,7 @@ def test_decode_with_nothing_above_threshold_is_empty():
     assert r.num_instances == 0 and not r.instance_map.any()
 
 
-def _tiny_yolo_seg(path, input_size=160, seed=0, layout="v8", nc=80):
+def _tiny_yolo_seg(path, input_size=160, seed=0, layout="v8", nc=80, dynamic=False):
     """A randomly initialised graph with a YOLO-seg export's inputs and outputs: images
     (1, 3, S, S) -> output0 = sigmoid(conv) scaled so boxes lie in input pixels, over A = S/8 * S/8
     anchors, and output1 (1, 32, S/4, S/4) = prototypes through a Resize. ``layout``:
@@ -159,6 +159,8 @@ def _tiny_yolo_seg(path, input_size=160, seed=0, layout="v8", nc=80):
     * ``"v5"``: output0 (1, A, 5 + nc + 32), objectness and class probabilities (YOLOv5/v7-seg);
     * ``"v5_as_v8"``: the same network as ``"v5"`` (same seed) exported in the v8 layout, class
       score = objectness x class probability (as /work/shared/tools/real_weights exports yolov5s-seg).
+
+    ``dynamic``: the input's and outputs' sizes are symbolic (an ``export.py --dynamic`` graph).
     """
     import onnx
     from onnx import TensorProto, helper, numpy_helper
@@ -204,11 +206,15 @@ def _tiny_yolo_seg(path, input_size=160, seed=0, layout="v8", nc=80):
         out0_shape = [1, c - 1, a]
     else:
         out0_shape = [1, c, a]
+    in_shape, out1_shape = [1, 3, s, s], [1, nm, s // 4, s // 4]
+    if dynamic:
+        in_shape, out1_shape = ["batch", 3, "height", "width"], ["batch", nm, "mh", "mw"]
+        out0_shape = ["batch", *("anchors" if d == a else d for d in out0_shape[1:])]
     inits = [numpy_helper.from_array(v.astype(v.dtype if v.dtype == np.int64 else np.float32), k) for k, v in w.items()]
     graph = helper.make_graph(
-        nodes, "tiny_yolo_seg", [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, s, s])],
+        nodes, "tiny_yolo_seg", [helper.make_tensor_value_info("images", TensorProto.FLOAT, in_shape)],
         [helper.make_tensor_value_info("output0", TensorProto.FLOAT, out0_shape),
-         helper.make_tensor_value_info("output1", TensorProto.FLOAT, [1, nm, s // 4, s // 4])], inits)
+         helper.make_tensor_value_info("output1", TensorProto.FLOAT, out1_shape)], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=9)
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
@@ -256,6 +262,17 @@ def test_a_tiny_v5_layout_model_runs_through_onnxruntime_as_its_v8_layout_twin(t
     np.testing.assert_array_equal(forced.instance_map, r5.instance_map)
     with pytest.raises(ValueError, match=r"v5.onnx: segmenter.layout=v8 .*\(1, 400, 117\)"):
         make_segmenter("model", path=v5, input_size=160, layout="v8")
+
+
+def test_a_dynamic_export_has_its_layout_read_from_its_first_outputs(tmp_path):
+    dyn = _tiny_yolo_seg(tmp_path / "dyn.onnx", seed=3, layout="v5", dynamic=True)
+    seg = make_segmenter("model", path=dyn, input_size=160)
+    assert seg.layout == "auto" and seg.session.get_outputs()[0].shape[1:] == ["anchors", 117]
+    static = make_segmenter("model", path=_tiny_yolo_seg(tmp_path / "v5.onnx", seed=3, layout="v5"), input_size=160)
+    r, ref = seg(_frame()), static(_frame())
+    assert r.num_instances >= 1
+    np.testing.assert_array_equal(r.instance_map, ref.instance_map)
+    np.testing.assert_array_equal(r.classes, ref.classes)
 
 
 def test_an_export_with_another_class_list_names_its_shapes_and_takes_its_class_map(tmp_path):
