@@ -130,8 +130,9 @@ def read_class_map(path=None) -> np.ndarray:
     return np.array([pairs[i] for i in range(n)], np.int64)
 
 
-def _layouts_read(nc, nm) -> str:
-    return "; ".join(f"{k} {v}" for k, v in LAYOUTS.items()) + f", with nm = {nm} from the prototypes (1, nm, m_h, m_w) and nc = {nc} from the class map"
+def _layouts_read(nc, nm=None) -> str:
+    nm = "nm (32 in the YOLO exports)" if nm is None else f"nm = {nm}"
+    return "; ".join(f"{k} {v}" for k, v in LAYOUTS.items()) + f", with {nm} from the prototypes (1, nm, m_h, m_w) and nc = {nc} from the class map"
 
 
 def find_layout(output0_shape, output1_shape, nc: int, layout: str = "auto") -> str:
@@ -143,7 +144,7 @@ def find_layout(output0_shape, output1_shape, nc: int, layout: str = "auto") -> 
     if layout not in LAYOUT_CHOICES:
         raise ValueError(f"segmenter.layout={layout!r}: expected one of {', '.join(LAYOUT_CHOICES)}")
     if len(s0) != 3 or len(s1) != 4 or s0[0] != 1 or s1[0] != 1:
-        raise ValueError(f"not a YOLO-seg output layout: {found}; the layouts read are {_layouts_read(nc, 'nm')}")
+        raise ValueError(f"not a YOLO-seg output layout: {found}; the layouts read are {_layouts_read(nc)}")
     nm = int(s1[1])
     fits = {"v8": s0[1] == 4 + nc + nm, "v5": s0[2] == 5 + nc + nm}
     if layout != "auto":
@@ -156,10 +157,11 @@ def find_layout(output0_shape, output1_shape, nc: int, layout: str = "auto") -> 
         return matched[0]
     if matched:  # (1, 4+nc+nm, 5+nc+nm): either layout, by its anchor count alone
         raise ValueError(f"{found}: both layouts fit ({_layouts_read(nc, nm)}); set segmenter.layout=v8 or v5")
-    # Neither fits the class map: say how many classes each reading would imply (a fine-tuned
-    # model with its own class list needs its own class map).
-    implied = [f"as {k} it would have {n} classes" for k, n in (("v8", s0[1] - 4 - nm), ("v5", s0[2] - 5 - nm)) if n >= 1]
-    hint = f" ({', '.join(implied)}: a model with another class list needs segmenter.class_map with that many rows)" if implied else ""
+    # Neither fits the class map: say how many classes the shapes imply, reading the longer axis
+    # as the anchors as in every real export (a fine-tuned model needs its own class map).
+    k, n = ("v8", s0[1] - 4 - nm) if s0[2] > s0[1] else ("v5", s0[2] - 5 - nm)
+    hint = (f" (read as {k} it would have {n} class{'es' if n > 1 else ''}: a model with another class list needs "
+            "segmenter.class_map with that many rows)") if n >= 1 else ""
     raise ValueError(f"unknown YOLO-seg output layout: {found}; the layouts read are {_layouts_read(nc, nm)}{hint}")
 
 
@@ -280,13 +282,13 @@ class ModelSegmenter:
         if len(inputs) != 1 or len(outputs) < 2 or len(inputs[0].shape) != 4:
             raise ValueError(f"segmenter.path={path}: expected one (1, 3, S, S) input and two outputs "
                              f"(YOLO-seg), found inputs {[i.shape for i in inputs]}, outputs {[o.shape for o in outputs]}; "
-                             f"the layouts read are {_layouts_read(nc, 32)}")
+                             f"the layouts read are {_layouts_read(nc)}")
         self.input_name = inputs[0].name
         # output0 (boxes, scores, coefficients) is the 3-D output, output1 (prototypes) the 4-D one
         by_rank = {len(o.shape): o for o in outputs}
         if 3 not in by_rank or 4 not in by_rank:
             raise ValueError(f"segmenter.path={path}: expected a 3-D and a 4-D output (YOLO-seg), "
-                             f"found {[o.shape for o in outputs]}; the layouts read are {_layouts_read(nc, 32)}")
+                             f"found {[o.shape for o in outputs]}; the layouts read are {_layouts_read(nc)}")
         self.output_names = [by_rank[3].name, by_rank[4].name]
         self.input_h, self.input_w = self._input_size(inputs[0].shape, path)
         # A static graph's layout is settled (and a wrong one reported) before the first frame;

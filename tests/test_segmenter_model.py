@@ -139,7 +139,7 @@ def test_an_unknown_layout_errors_with_the_shapes_and_the_layouts_read():
     with pytest.raises(ValueError, match=r"not a YOLO-seg output layout: found output0 \(300, 38\)"):
         decode(np.zeros((300, 38), np.float32), protos, lb, read_class_map(), ModelParams(path="unused"))
     # a 20-class v8 export with the COCO map: the message says what the shapes imply
-    with pytest.raises(ValueError, match="as v8 it would have 20 classes.*segmenter.class_map"):
+    with pytest.raises(ValueError, match="read as v8 it would have 20 classes: .*segmenter.class_map"):
         decode(np.zeros((1, 56, 400), np.float32), protos, lb, read_class_map(), ModelParams(path="unused"))
 
 
@@ -275,12 +275,23 @@ def test_a_dynamic_export_has_its_layout_read_from_its_first_outputs(tmp_path):
     np.testing.assert_array_equal(r.classes, ref.classes)
 
 
+def test_an_export_without_prototypes_is_refused_with_its_shapes(tmp_path, tiny_model):
+    """A detection-only graph (or a YOLOv7 u7 export that lost its prototypes output)."""
+    import onnx
+
+    m = onnx.load(tiny_model)
+    del m.graph.output[1]
+    onnx.save(m, str(tmp_path / "det.onnx"))
+    with pytest.raises(ValueError, match=r"det.onnx: expected one .* outputs \[\[1, 116, 400\]\]; the layouts read are v8"):
+        make_segmenter("model", path=str(tmp_path / "det.onnx"), input_size=160)
+
+
 def test_an_export_with_another_class_list_names_its_shapes_and_takes_its_class_map(tmp_path):
     path = _tiny_yolo_seg(tmp_path / "m20.onnx", nc=20)
     with pytest.raises(ValueError) as e:
         make_segmenter("model", path=path, input_size=160)
     msg = str(e.value)
-    assert "m20.onnx" in msg and "(1, 56, 400)" in msg and "(1, 32, 40, 40)" in msg and "as v8 it would have 20 classes" in msg
+    assert "m20.onnx" in msg and "(1, 56, 400)" in msg and "(1, 32, 40, 40)" in msg and "read as v8 it would have 20 classes" in msg
     cmap = tmp_path / "map20.csv"
     cmap.write_text("model_index,nyu40_id\n" + "".join(f"{i},{[5, 6, 3, 7][i % 4]}\n" for i in range(20)))
     seg = make_segmenter("model", path=path, input_size=160, class_map=str(cmap))
