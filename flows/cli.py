@@ -20,6 +20,7 @@ commands:
   score   score an external trajectory and/or mesh against a dataset's ground truth
   batch   every scene of a split (dataset.split, batch.scenes_file or batch.seeds): one table per batch
   train   train the 2D-3D network on synthetic scenes built by the cached flow (conf/train.yaml)
+  store   `store verify [paths.store=...] [--remove]`: re-hash artifacts against their digests
 """
 
 
@@ -83,6 +84,7 @@ def batch_app(cfg: DictConfig) -> None:
 
 
 COMMANDS = {"run": run_app, "score": score_app, "train": train_app, "batch": batch_app}
+CONFIG_NAMES = {"run": "config", "score": "score", "train": "train", "batch": "batch"}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -91,9 +93,22 @@ def main(argv: list[str] | None = None) -> None:
         print(USAGE)
         return
     command, rest = argv[0], argv[1:]
+    if command == "store":  # not a Hydra app: it reads no step config, only where the store is
+        from flows.store_integrity import store_command
+
+        raise SystemExit(store_command(rest))
     if command not in COMMANDS:
         print(f"semrecon: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
         raise SystemExit(2)
+    multirun = [a for a in rest if a in ("-m", "--multirun")]
+    overrides = [a for a in rest if a not in multirun]
+    if multirun and not any(a.startswith("-") for a in overrides):  # a sweep: every member before the first
+        from flows.validation import ConfigError, sweep_problems
+
+        problems = sweep_problems(CONFIG_NAMES[command], overrides)
+        if problems:
+            print(ConfigError(problems).report(f"{command} -m"), file=sys.stderr, flush=True)
+            raise SystemExit(2)
     sys.argv = [f"semrecon {command}", *rest]
     COMMANDS[command]()
 

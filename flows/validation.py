@@ -339,3 +339,60 @@ def validate(cfg: DictConfig, config_name: str = "config", overrides: Sequence[s
                 problems.append(f"batch.scene_overrides.{scene}: {p}")
     if problems:
         raise ConfigError(problems)
+
+
+# -- a multirun's members, all before the first ----------------------------------------------------
+def sweep_problems(config_name: str, overrides: Sequence[str]) -> list[str]:
+    """Every member of ``semrecon <cmd> -m <overrides>`` (Hydra's basic sweeper: the command line's
+    sweeps and ``hydra.sweeper.params``) checked before the first runs: a bad value in the last
+    member must not wait for the others' work. A problem of some members only is prefixed with
+    their swept values. Empty when the sweep cannot be expanded here (Hydra then reports it)."""
+    from hydra import compose, initialize_config_dir
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    try:
+        parsed = parser.parse_overrides(list(overrides))
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            fixed = [o.input_line for o in parsed if not o.is_sweep_override()]
+            sweeper = compose(config_name=config_name, overrides=fixed, return_hydra_config=True).hydra.sweeper
+            if not str(sweeper.get("_target_", "")).endswith("BasicSweeper"):
+                return []
+            params = [f"{k}={v}" for k, v in (sweeper.get("params") or {}).items()]
+            every = parser.parse_overrides(params + list(overrides))
+            swept = {o.get_key_element() for o in every if o.is_sweep_override()}
+            [members] = BasicSweeper.split_arguments(every, None)
+            found = []
+            bases: dict[tuple, DictConfig] = {}  # one composition per set of group choices (~1 s each)
+            for m in members:
+                cfg, reference = _member_config(config_name, m, bases, parser)
+                found.append((m, config_problems(cfg, config_name, m, reference)))
+    except Exception:  # noqa: BLE001 - a sweep Hydra itself refuses: its own message is the one to see
+        return []
+    out: list[str] = []
+    for member, problems in found:
+        label = " ".join(o for o in member if o.split("=", 1)[0] in swept)
+        for p in problems:
+            line = p if all(p in q for _, q in found) else f"[{label}] {p}"
+            if line not in out:
+                out.append(line)
+    return out
+
+
+def _member_config(config_name: str, member: list[str], bases: dict, parser) -> tuple[DictConfig, dict]:
+    """A member's config and reference: its group choices composed once (shared by the members
+    that make the same choices), its other overrides applied as Hydra applies them."""
+    import copy
+
+    from hydra import compose
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+    choices = group_choices(member)
+    if tuple(choices) not in bases:
+        bases[tuple(choices)] = compose(config_name=config_name, overrides=choices)
+    base = bases[tuple(choices)]
+    cfg = copy.deepcopy(base)
+    rest = [o for o in member if o not in choices and not o.lstrip("+~").startswith("hydra")]
+    ConfigLoaderImpl._apply_overrides_to_config(parser.parse_overrides(rest), cfg)
+    return cfg, OmegaConf.to_container(base, resolve=False)

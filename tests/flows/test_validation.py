@@ -156,3 +156,20 @@ def test_semrecon_score_batch_and_train_refuse_before_any_work(tmp_path):
     assert "masks.t_iou=2: must be in [0, 1)" in semrecon_fails("batch", "masks.t_iou=2", "runner.orchestrator=none", *common)
     assert "tsdf.voxel_size=-0.02" in semrecon_fails("train", "tsdf.voxel_size=-0.02", *common)
     assert not (tmp_path / "store").exists()
+
+
+# -- sweeps ----------------------------------------------------------------------------------------
+def test_every_member_of_a_sweep_is_checked_and_a_problem_of_all_is_listed_once():
+    from flows.validation import sweep_problems
+
+    assert sweep_problems("config", ["+sweep=mask_thresholds"]) == []  # 12 members from the sweep's config
+    assert sweep_problems("config", ["+sweep=mask_thresholds", "masks.t_p2=3"]) == ["masks.t_p2=3: must be in [0, 1]"]
+    assert sweep_problems("config", ["masks.t_iou=0.3,5", "tsdf.voxel_size=0.04"]) == [
+        "[masks.t_iou=5] masks.t_iou=5: must be in [0, 1)"]
+
+
+def test_semrecon_run_m_refuses_a_bad_last_member_before_the_first_runs(tmp_path):
+    err = semrecon_fails("run", "-m", "tsdf.voxel_size=0.04,-0.02", f"paths.store={tmp_path / 'store'}",
+                         f"paths.outputs={tmp_path / 'out'}", "runner.orchestrator=none")
+    assert "[tsdf.voxel_size=-0.02] tsdf.voxel_size=-0.02: must be a positive number" in err
+    assert not (tmp_path / "store").exists()
