@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from flows.store import ArtifactRef, ArtifactStore, ArtifactWriter, cache_key
 from flows import datasets
+from flows import store_integrity
 from tasks import frames as frames_task
 from tasks import keyframes as keyframes_task
 from tasks import scoring as scoring_task
@@ -147,20 +148,47 @@ class StepOutcome:
 
 
 def run_step(step: Step, ctx: SceneContext, upstream: Mapping[str, ArtifactRef]) -> StepOutcome:
-    """Reuse the step's complete artifact if the store has it, else compute and commit it."""
+    """Reuse the step's complete artifact if the store has it and its chunks are intact, else
+    compute and commit it.
+
+    Damaged artifacts (``flows.store_integrity``). Every chunk carries a CRC-32C. A cached
+    artifact has its chunk files checked against it before it is reused. The check reads the files
+    but decompresses nothing. A damaged one is marked incomplete, with a warning that names it, and
+    recomputed in this run; downstream keys then follow its new digest. A user expects a rerun to
+    repair itself. Found only where it is read, the damage would fail whichever later step or
+    output decodes the bad chunk first, or no step at all: with tsdf and score both cached, only
+    the run's outputs read the mesh. Each step of a run passes through here, so every artifact a
+    run reads has been checked. A full re-hash, which also finds a valid chunk copied over
+    another, reads and decodes everything; that is ``semrecon store verify``, not every run.
+
+    A compute that still fails on a read (an input written before checksums, or damaged since it
+    was checked) is named: the damaged input is marked incomplete and the error names it, so the
+    next run recomputes it.
+    """
     t0 = time.perf_counter()
     key = cache_key(step.name, step.version_for(ctx.cfg), step.config(ctx.cfg), {n: upstream[n].digest for n in step.upstream})
     names = (ctx.dataset, ctx.scene, step.name, key)
     ref = ctx.store.lookup(*names)
+    if ref is not None and store_integrity.damaged_chunks(ctx.store, ref):
+        ref = None  # checked again under the lock, and set aside there
     if ref is None:
         with ctx.store.lock(*names):
             ref = ctx.store.lookup(*names)  # another process may have finished it while we waited
+            if ref is not None and (problems := store_integrity.damaged_chunks(ctx.store, ref)):
+                store_integrity.set_aside(ctx.store, ref, problems)
+                ref = None
             if ref is None:
                 inputs = {n: ctx.store.open(upstream[n]) for n in step.upstream}
-                with ctx.store.writer(*names) as w:
-                    step.compute(ctx, inputs, w)
-                    _fault_pause(step.name)
-                    w.timings["compute_seconds"] = round(time.perf_counter() - t0, 3)
+                try:
+                    with ctx.store.writer(*names) as w:
+                        step.compute(ctx, inputs, w)
+                        _fault_pause(step.name)
+                        w.timings["compute_seconds"] = round(time.perf_counter() - t0, 3)
+                except Exception as e:
+                    damaged = store_integrity.damaged_input(ctx.store, {n: upstream[n] for n in step.upstream}, e)
+                    if damaged is not None:
+                        raise damaged from e
+                    raise
                 seconds = time.perf_counter() - t0
                 log.info("[%s] %-6s computed in %.1f s (%s)", ctx.scene, step.name, seconds, key)
                 return StepOutcome(w.ref, False, seconds)

@@ -15,7 +15,8 @@ fsspec URL (``s3://bucket/semrecon``, ``memory://...``).
   what depends on it get new keys.
 * An artifact's ``digest`` is a hash of its content (array bytes, shapes, dtypes and attributes),
   computed while it is written. Downstream keys use digests, so a recomputed upstream that gives
-  the same bytes keeps its downstream valid.
+  the same bytes keeps its downstream valid. Every chunk also ends with a CRC-32C of its bytes;
+  ``flows.store_integrity`` checks both (``semrecon store verify``).
 * Completion protocol: on local disk an artifact is written under a temporary name and renamed into
   place when fully written (rename is atomic on POSIX). On object stores, which cannot rename, it is
   written in place and ``attrs["complete"]`` is set last. Either way only groups with
@@ -41,14 +42,17 @@ from typing import Any, Mapping
 import fsspec
 import numpy as np
 import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import FsspecStore, LocalStore
 
+from flows.store_integrity import ContentDigest, json_default, row_ranges
 from flows.store_names import check_name, scene_folder, scene_of_folder
 
 FORMAT_VERSION = 1  # bump when the layout of the store itself changes
 _TMP_MARK = ".partial-"
 _HOST = socket.gethostname().replace("-", "_")
 _NO_SPACE = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
+CHUNK_CHECKSUMS = True
 
 
 @dataclass(frozen=True)
@@ -66,39 +70,15 @@ class ArtifactRef:
 def cache_key(step: str, version: str, config: Any, upstream: Mapping[str, str]) -> str:
     """Hash of (step, VERSION, config subtree, upstream digests): 20 hex characters."""
     payload = {"format": FORMAT_VERSION, "step": step, "version": version, "config": config, "upstream": dict(upstream)}
-    text = json.dumps(payload, sort_keys=True, default=_json_default)
+    text = json.dumps(payload, sort_keys=True, default=json_default)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"cannot hash config value of type {type(o).__name__}: {o!r}")
-
-
-class _Digest:
-    """Incremental content hash of an artifact (blake2b, order-independent across arrays)."""
-
-    def __init__(self) -> None:
-        self._parts: dict[str, "hashlib._Hash"] = {}
-
-    def update(self, name: str, data: np.ndarray) -> None:
-        h = self._parts.setdefault(name, hashlib.blake2b(digest_size=16))
-        data = np.ascontiguousarray(data)
-        h.update(f"{data.dtype.str}{data.shape}".encode())
-        h.update(data.tobytes())
-
-    def finish(self, attrs: Mapping[str, Any]) -> str:
-        h = hashlib.blake2b(digest_size=16)
-        for name in sorted(self._parts):
-            h.update(name.encode())
-            h.update(self._parts[name].digest())
-        h.update(json.dumps(attrs, sort_keys=True, default=_json_default).encode())
-        return h.hexdigest()
+def chunk_compressors() -> tuple:
+    """Every array's bytes-to-bytes codecs: zarr's default zstd, then a CRC-32C of the compressed
+    chunk. ``CHUNK_CHECKSUMS = False`` only to measure what the checksums cost."""
+    zstd = ZstdCodec(level=0, checksum=False)
+    return (zstd, Crc32cCodec()) if CHUNK_CHECKSUMS else (zstd,)
 
 
 class ArtifactWriter:
@@ -115,12 +95,14 @@ class ArtifactWriter:
         self.attrs: dict[str, Any] = {}
         self.timings: dict[str, Any] = {}
         self.ref: ArtifactRef | None = None  # set when the transaction commits
-        self._digest = _Digest()
+        self._digest = ContentDigest()
         self._streams: dict[str, zarr.Array] = {}
+        self._rows: dict[str, set[int]] = {}  # streamed rows written, recorded so a verify can re-hash them
 
     def put(self, name: str, data: np.ndarray, chunks: tuple[int, ...] | None = None) -> None:
         data = np.asarray(data)
-        arr = self.group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks or "auto")
+        arr = self.group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks or "auto",
+                                      compressors=chunk_compressors())
         if data.size:
             arr[...] = data
         self._digest.update(name, data)
@@ -129,17 +111,24 @@ class ArtifactWriter:
         """An array streamed one row (frame) at a time along axis 0; rows never written keep fill_value."""
         chunks = (1,) + tuple(shape[1:])
         self._streams[name] = self.group.create_array(
-            name, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value
+            name, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value, compressors=chunk_compressors()
         )
+        self._rows[name] = set()
 
     def append(self, name: str, index: int, value: np.ndarray) -> None:
         arr = self._streams[name]
         value = np.asarray(value, dtype=arr.dtype)
+        if index in self._rows[name]:  # a second update would hash both values
+            raise ValueError(f"row {index} of {name!r} was already written")
         arr[index] = value
+        self._rows[name].add(int(index))
         self._digest.update(f"{name}[{index}]", value)
 
     def finish(self) -> str:
         return self._digest.finish(self.attrs)
+
+    def rows(self) -> dict[str, list[list[int]]]:
+        return {name: row_ranges(rows) for name, rows in self._rows.items()}
 
 
 class ArtifactStore:
@@ -196,6 +185,12 @@ class ArtifactStore:
         if group.attrs.get("complete") is not True:
             raise FileNotFoundError(f"artifact {ref.uri} is not complete")
         return group
+
+    def mark_incomplete(self, ref: ArtifactRef, reason: str) -> None:
+        """A damaged artifact no longer counts as complete (``lookup`` ignores it, the next writer
+        replaces it); ``attrs["damaged"]`` says why."""
+        path = self.path(ref.dataset, ref.scene, ref.step, ref.key)
+        zarr.open_group(self._zarr_store(path, False), mode="r+").attrs.update({"complete": False, "damaged": reason})
 
     def list(self, dataset: str | None = None, scene: str | None = None, step: str | None = None) -> list[ArtifactRef]:
         """Complete artifacts matching the given names (None = any), sorted by path."""
@@ -332,7 +327,11 @@ class _WriteTransaction:
     def _commit(self) -> None:
         attrs = dict(self.writer.attrs)
         digest = self.writer.finish()
-        meta = {"digest": digest, "step": self.names[2], "key": self.names[3], "timings": dict(self.writer.timings)}
+        meta = {"digest": digest, "step": self.names[2], "key": self.names[3], "timings": dict(self.writer.timings),
+                "rows": self.writer.rows()}
+        clash = sorted(set(attrs) & set(meta))
+        if clash:  # they would overwrite the hashed value, and no verify could re-hash it
+            raise ValueError(f"attributes {clash} of {self.store.uri(self.final)} are names the store reserves")
         self.writer.group.attrs.update({**attrs, **meta})
         if self.store.local:
             self.writer.group.attrs["complete"] = True
