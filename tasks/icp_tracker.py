@@ -769,6 +769,7 @@ def track_icp(
     fitness = np.zeros(num_frames)
     notes: list[str] = []
     started = False
+    seen = [np.inf, -np.inf]  # valid depth (metres) of the frames read before tracking could start
     from tasks.frames import prefetch as read_ahead
 
     for i, (valid, color, depth) in enumerate(read_ahead(frames, prefetch)):
@@ -784,6 +785,9 @@ def track_icp(
                     notes.append(f"frame {i} {'relocalised' if relocalised[i] else 'lost'}: {why}")
             except _NoStart:
                 notes.append(f"frame {i}: too little depth to start tracking on")
+                z = depth[np.isfinite(depth) & (depth > 0)]
+                if z.size:
+                    seen = [min(seen[0], float(z.min())), max(seen[1], float(z.max()))]
         else:
             tracker.skip()
         seconds[i] = time.perf_counter() - t0
@@ -792,7 +796,12 @@ def track_icp(
         if progress:
             progress(1)
     if not started:
-        raise ValueError("icp tracker: the sequence has no valid frame with depth to start from")
+        why = (f"the depths it read lie in [{seen[0]:.3g}, {seen[1]:.3g}] m, and fewer than "
+               f"{params.min_valid_depth_share:.0%} of a frame's pixels within [{params.depth_min_m:g}, "
+               f"{params.depth_max_m:g}] m (tracker.icp.depth_min_m / depth_max_m)"
+               if np.isfinite(seen[0]) else "no frame has a valid depth pixel")
+        raise ValueError(f"icp tracker: the sequence has no valid frame with depth to start from: {why}; "
+                         "check dataset.depth_scale (raw depth units per metre; null = the format's own)")
     loops: list = []
     if params.loop_closure.enabled:
         t0 = time.perf_counter()

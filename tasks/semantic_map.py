@@ -66,7 +66,7 @@ from tasks.semantic_objects import (ConsistentMasks, MapObject, PropagationParam
                                     pixel_voxel_keys, unpack_keys)
 from tasks.view_quality import partial_view_scores
 
-VERSION = "2"
+VERSION = "3"  # 3: fill_from_map on by default
 
 
 @dataclass

@@ -24,7 +24,9 @@ class PropagationParams:
     ``min_segment_px`` (20): smaller segments (valid-depth pixels in R*) never touch the map.
     The defaults of ``rule`` ("evidence"), ``view_discount`` (1), ``iou_domain`` ("known"),
     ``support`` ("detection"), ``unsupported`` ("detection"), ``stuff_classes`` and
-    ``t_create`` (0.2) are the tuning on the synthetic benchmark (``benchmarks/masks.py``,
+    ``t_create`` (0.2) and ``fill_from_map`` (True: on seeds 100-104 the final pass's 2D mIoU
+    59.7 -> 60.9, coverage 97.0 -> 99.4 %, consistency 95.7 -> 95.8 %, 3D 58.8 -> 58.7) are the
+    tuning on the synthetic benchmark (``benchmarks/masks.py``,
     seeds 100-104, simulated segmenter v1 at its default strength; see its printout).
     ``unsupported="detection"``: a detection that R* keeps fewer than ``min_segment_px``
     valid-depth pixels of (no geometric support: glass panes, thin chair legs, noisy depth)
@@ -55,7 +57,7 @@ class PropagationParams:
     iou_domain: str = "known"  # "all" (paper) | "known"
     min_known_share: float = 0.25
     support: str = "detection"  # "filtered" (paper) | "detection"
-    fill_from_map: bool = False
+    fill_from_map: bool = True  # unlabelled pixels inside a confident object's o_i^rp take its class
     min_confirmations: int = 0  # corrections only by objects reconfirmed this often
     extend_on_correction: bool = False  # rule "paper"
     min_observations: int = 2  # final pass
@@ -80,7 +82,7 @@ class PropagationParams:
     def paper(cls, **overrides) -> "PropagationParams":
         """The paper's rules as written: fixed classes, raw probabilities, plain IoU, R* output."""
         kw = dict(rule="paper", view_discount=0.0, iou_domain="all", support="filtered", t_create=0.9,
-                  unsupported="drop")
+                  unsupported="drop", fill_from_map=False)
         kw.update(overrides)
         return cls(**kw)
 

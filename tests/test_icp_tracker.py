@@ -363,3 +363,12 @@ def test_on_frame_gets_each_tracked_frame_with_the_pose_returned_for_it(sequence
     for i, (pose, depth) in seen.items():
         np.testing.assert_array_equal(pose, res.poses[i])
         assert depth is frames[i][1]  # the frame as read, for the fusion beside the tracker
+
+
+def test_depth_in_the_wrong_unit_is_named_with_its_range_and_the_option_to_fix(sequence):
+    """Millimetre depth read as metres (dataset.depth_scale=1.0 on a millimetre dataset): no frame
+    can start tracking, and the error says where the depths lie and which option sets the unit."""
+    _, frames = sequence
+    in_mm = [(c, d * 1000.0) for c, d in frames[:3]]
+    with pytest.raises(ValueError, match=r"depths it read lie in \[\d.*\] m.*dataset\.depth_scale"):
+        run(in_mm)

@@ -12,3 +12,4 @@ support: filtered
 unsupported: drop
 t_create: 0.9
 final_pass: false
+fill_from_map: false
