@@ -1,11 +1,12 @@
 """Static HTML reports that open from disk: one per run (``report.html`` beside ``metrics.json``) and
-one per batch or sweep (its table and plots). Images are PNG files in a ``report/`` folder beside the
-page, linked relatively, so a folder can be copied or zipped as it is.
+one per batch or sweep (its table and plots). Pictures and scripts live in a ``report/`` folder
+beside the page, linked relatively, so a folder can be copied or zipped as it is and opens offline.
 
-The per-run pictures are drawn with numpy + OpenCV (no matplotlib import at the end of every run):
-mask thumbnails in the NYU40 palette and an orthographic point splat of the mesh, because Open3D's
-offscreen renderer needs a display or EGL that a headless machine does not have. Plots of tables
-(batch, sweep) use matplotlib with the Agg backend.
+A run's page: an interactive mesh viewer, the trajectory and per-class plots (plotly.js figures,
+``flows.report_viewer``), the NYU40 legend, mask thumbnails (PNG, numpy + OpenCV) and the metrics
+grouped with units and meanings (``flows.report_metrics``). ``render_points`` (an orthographic
+point splat) stays for notebooks: Open3D's offscreen renderer needs a display or EGL that a
+headless machine does not have. Plots of tables (batch, sweep) use matplotlib with the Agg backend.
 """
 
 from __future__ import annotations
@@ -114,16 +115,21 @@ def link(folder: str, target: str, text: str | None = None) -> str | None:
     return f"<a href='{html.escape(rel)}'>{html.escape(text or rel)}</a>"
 
 
-_STYLE = ("body{font-family:sans-serif;margin:1.5em;max-width:1200px} table{border-collapse:collapse;font-size:13px;"
+_STYLE = ("body{font-family:sans-serif;margin:1.5em;max-width:1400px} table{border-collapse:collapse;font-size:13px;"
           "margin-bottom:1em} td,th{border:1px solid #ccc;padding:2px 6px;text-align:right} th{background:#eee}"
-          " img{margin:4px;border:1px solid #ddd} .wide{overflow-x:auto} .status-failed td{background:#fde2e2}"
-          " .status-ok td:first-child{background:#e3f5e1}")  # fmt: skip
+          " td.l{text-align:left} td.m{color:#555;max-width:34em} img{margin:4px;border:1px solid #ddd;max-width:100%;height:auto}"
+          " .wide{overflow-x:auto} .status-failed td{background:#fde2e2} .status-ok td:first-child{background:#e3f5e1}"
+          " .row{display:flex;flex-wrap:wrap;gap:12px;align-items:flex-start} .plot{flex:1 1 520px;min-width:320px;border:1px solid #ddd}"
+          " .viewer{flex:3 1 640px;min-width:320px} .swatch{display:inline-block;width:14px;height:14px;border:1px solid #888}"
+          " .group{display:inline-block;vertical-align:top;margin-right:1.5em} .group h3{margin:.3em 0} .note{color:#555;font-size:13px}")  # fmt: skip
 
 
-def write_page(path: str, title: str, sections: Iterable[tuple[str, str]]) -> str:
-    """An HTML page of (heading, html) sections; links inside it are relative to its folder."""
+def write_page(path: str, title: str, sections: Iterable[tuple[str, str]], scripts: Sequence[str] = ()) -> str:
+    """An HTML page of (heading, html) sections; links inside it are relative to its folder;
+    ``scripts``: relative paths of JavaScript files the page loads first (report/plotly.min.js)."""
     body = "".join(f"<h2>{html.escape(h)}</h2><div class='wide'>{content}</div>" for h, content in sections)
-    page = f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>{_STYLE}</style></head>"
+    head = "".join(f"<script src='{html.escape(js)}'></script>" for js in scripts)
+    page = f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>{_STYLE}</style>{head}</head>"
     page += f"<body><h1>{html.escape(title)}</h1>{body}</body></html>\n"
     tmp = f"{path}.partial-{os.getpid()}"
     with open(tmp, "w") as f:
@@ -152,40 +158,69 @@ def mask_thumbnails(frames, segment, masks, count: int = 3) -> list[np.ndarray]:
             for k in picks]  # fmt: skip
 
 
-def write_run_report(store, refs: Mapping[str, Any], metrics: Mapping[str, Any], output_dir: str) -> str:
-    """``report.html`` + ``report/*.png`` in the run folder: metrics, per-step times, the trajectory, the
-    mesh (colour and, when labelled, semantic) and a few raw vs consistent masks."""
+def write_run_report(store, refs: Mapping[str, Any], metrics: Mapping[str, Any], output_dir: str, max_faces: int = 40000) -> str:
+    """``report.html`` + ``report/`` in the run folder: the mesh viewer (colour, semantic labels when a
+    semantic step ran, the camera path) with the NYU40 legend, the trajectory under the ATE's
+    alignment, per-class IoU, a few raw vs consistent masks, the grouped metrics and the steps.
+    A section appears only when the steps it shows ran. ``max_faces``: the viewer's decimated mesh."""
+    from flows import report_metrics as rm
+    from flows import report_viewer as rv
+
     img_dir = os.path.join(output_dir, "report")
+    rel = lambda p: os.path.relpath(p, output_dir).replace(os.sep, "/")  # noqa: E731
+    js = rel(rv.write_plotly_js(img_dir))
     fr, po, ts = (store.open(refs[k]) for k in ("frames", "poses", "tsdf"))
-    est = po["poses"][:][:, :3, 3]
-    gt = fr["gt_poses"][:][:, :3, 3] if fr.attrs.get("has_gt_poses") else None
-    pictures = [write_png(os.path.join(img_dir, "trajectory.png"), trajectory_image(est, gt))]
-    vertices = ts["vertices"][:]
-    pictures.append(write_png(os.path.join(img_dir, "mesh.png"), render_points(vertices, ts["colors"][:])))
-    masks = []
+    poses = po["poses"][:]
+    gt = fr["gt_poses"][:] if fr.attrs.get("has_gt_poses") else None
     semantic = next((k for k in ("decode", "labels") if k in refs), None)  # the network's labels when it ran
-    if semantic:
-        labels = store.open(refs[semantic])["vertex_labels"][:]
-        pictures.append(write_png(os.path.join(img_dir, "semantic_mesh.png"), render_points(vertices, colorize(labels))))
+    labels = store.open(refs[semantic])["vertex_labels"][:] if semantic else None
+    vertices = ts["vertices"][:]
+    sections = [("Summary", _summary(metrics, semantic))]
+    if len(vertices):
+        fig = rv.mesh_figure(vertices, ts["faces"][:], ts["colors"][:], labels, poses, max_faces)
+        note = (f"<p class='note'>Drag to turn, scroll to zoom. The viewer shows {fig['shown_faces']:,} of {int(ts['faces'].shape[0]):,}"
+                " triangles (quadric decimation); mesh.ply is full. Red: the estimated camera path.</p>")  # fmt: skip
+        viewer = f"<div class='viewer'>{rv.plot_div('mesh_viewer', fig, 560)}{note}</div>"
+        if labels is not None:
+            who = "the network's" if semantic == "decode" else "label fusion's"
+            legend = f"<div><p class='note'>NYU40 classes of {who} labels (also the masks' colours)</p>{rv.legend_html(labels)}</div>"
+            sections.append(("Mesh, semantic labels and camera path", f"<div class='row'>{viewer}{legend}</div>"))
+        else:
+            sections.append(("Mesh and camera path", viewer))
+    traj = rv.aligned_trajectory(poses, gt)
+    figs = rv.trajectory_figures(traj)
+    if figs:
+        heading = "Trajectory against ground truth (ATE alignment)" if traj["error"] is not None else "Trajectory (no ground truth)"
+        sections.append((heading, "<div class='row'>" + "".join(rv.plot_div(f"trajectory_{i}", f, 420) for i, f in enumerate(figs)) + "</div>"))
+    bars = rv.per_class_figure(rv.confusions_of(store, refs))
+    if bars:
+        sections.append(("Per-class IoU on the observed ground-truth vertices", rv.plot_div("per_class", bars, 380)))
     if "masks" in refs:
         thumbs = mask_thumbnails(fr, store.open(refs["segment"]), store.open(refs["masks"]))
         masks = [write_png(os.path.join(img_dir, f"masks_{k}.png"), t) for k, t in enumerate(thumbs)]
+        sections.append(("Keyframes: colour | raw masks | consistent masks (NYU40 palette)", _images(output_dir, masks)))
+    sections.append(("Metrics", rm.metrics_html(metrics)))
     steps = [{"step": k, "cached": s["cached"], "seconds": metrics.get("timings_s", {}).get(k), "compute_seconds": s.get("compute_seconds"),
               "key": s["key"]} for k, s in metrics.get("steps", {}).items()]  # fmt: skip
-    shown = scalar_metrics(metrics)
-    sections = [
-        ("Metrics", html_table([{"metric": k, "value": v} for k, v in shown.items()])),
-        ("Steps", html_table(steps)),
-        ("Trajectory (top view: estimate blue, ground truth green), mesh, semantic mesh", _images(output_dir, pictures)),
-    ]
-    if masks:
-        sections.append(("Keyframes: colour | raw masks | consistent masks (NYU40 palette)", _images(output_dir, masks)))
+    sections.append(("Steps", html_table(steps)))
     if metrics.get("skipped_steps"):
         sections.append(("Not run", html_table([{"step": k, "why": v} for k, v in metrics["skipped_steps"].items()])))
-    files = [f for f in ("mesh.ply", "semantic_mesh.ply", "trajectory.txt", "labels.txt", "instances.json", "metrics.json")
-             if os.path.exists(os.path.join(output_dir, f))]  # fmt: skip
+    files = [f for f in ("mesh.ply", "semantic_mesh.ply", "semantic_mesh_labelfusion.ply", "trajectory.txt", "labels.txt", "per_class.csv",
+                         "instances.json", "metrics.json", "cli.log") if os.path.exists(os.path.join(output_dir, f))]  # fmt: skip
     sections.append(("Files", " ".join(f"<a href='{f}'>{f}</a>" for f in files)))
-    return write_page(os.path.join(output_dir, "report.html"), f"semrecon run: {metrics.get('dataset')}/{metrics.get('scene')}", sections)
+    title = f"semrecon run: {metrics.get('dataset')}/{metrics.get('scene')}"
+    return write_page(os.path.join(output_dir, "report.html"), title, sections, scripts=[js])
+
+
+def _summary(metrics: Mapping[str, Any], semantic: str | None) -> str:
+    """One line of what ran and the headline numbers."""
+    from flows.report_metrics import describe, format_value
+
+    keys = ("ate_rmse_m", "recon_accuracy_m", "recon_completeness_m", "recon_fscore", "mask_agreement_consistent", "miou", "labelfusion_miou")
+    shown = [f"<b>{k}</b> {format_value(metrics[k], describe(k)[1])}" for k in keys if isinstance(metrics.get(k), (int, float))]
+    ran = f"{metrics.get('num_frames')} frames, {len(metrics.get('steps', {}))} steps"
+    ran += ", semantic labels by " + ("the network" if semantic == "decode" else "label fusion") if semantic else ", geometry only (see Not run)"
+    return f"<p>{html.escape(ran)}. " + " · ".join(shown) + "</p>"
 
 
 # -- tables (batch, sweep) ------------------------------------------------------------------------

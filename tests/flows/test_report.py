@@ -1,6 +1,7 @@
 """Reports open from disk: a run's report.html links its pictures relatively, and the pictures show
 the run (mask thumbnails in the NYU40 palette, a mesh rendering that is not an empty canvas)."""
 
+import json
 import os
 import re
 
@@ -18,19 +19,45 @@ def _linked_images(page_path):
     return [os.path.join(os.path.dirname(page_path), src) for src in re.findall(r"<img src='([^']+)'", page)]
 
 
-def test_a_run_writes_a_report_whose_relative_links_resolve_and_whose_pictures_show_the_run(small_cfg, tmp_path):
+def _plot_specs(page_text):
+    """{div id: plotly spec} of the page's figures."""
+    specs = re.findall(r"Plotly.newPlot\('([^']+)',f.data", page_text)
+    bodies = re.findall(r"var f=(\{.*?\});Plotly.newPlot", page_text)
+    return {k: json.loads(b.replace("<\\/", "</")) for k, b in zip(specs, bodies)}
+
+
+def test_a_run_writes_a_self_contained_report_with_viewer_legend_aligned_trajectory_and_grouped_metrics(small_cfg, tmp_path):
     out = tmp_path / "run"
     metrics = reconstruct(small_cfg(), str(out)).metrics
     page = out / "report.html"
     text = page.read_text()
-    assert "ate_rmse_m" in text and "room0000" in text and str(tmp_path) not in text  # no absolute paths
+    assert "room0000" in text and str(tmp_path) not in text  # no absolute paths
+    assert "<script src='report/plotly.min.js'>" in text and "http" not in text.split("<body>")[1]  # offline: no CDN
+    assert (out / "report" / "plotly.min.js").stat().st_size > 1_000_000
     images = _linked_images(str(page))
-    names = {os.path.basename(p) for p in images}
-    assert {"trajectory.png", "mesh.png", "semantic_mesh.png", "masks_0.png"} <= names
+    assert {"masks_0.png"} <= {os.path.basename(p) for p in images}
     for p in images:
         assert os.path.isfile(p), p
-    mesh = cv2.imread(str(out / "report" / "mesh.png"))
-    assert (mesh < 250).any(-1).mean() > 0.1  # the mesh covers the picture
+    specs = _plot_specs(text)
+    assert {"mesh_viewer", "trajectory_0", "trajectory_1", "per_class"} <= set(specs)
+    viewer = specs["mesh_viewer"]["data"]
+    assert [t["name"] for t in viewer] == ["colour", "semantic", "camera path"]
+    assert len(viewer[0]["vertexcolor"]) == len(viewer[0]["x"]) and max(viewer[0]["i"]) < len(viewer[0]["x"])
+    # the legend names the classes the semantic mesh shows
+    shown = {n for n in viewer[1]["text"]}
+    legend = re.findall(r"<td class='l'>([^<]+)</td><td>\d+</td><td>[\d.]+ %</td>", text)
+    assert shown <= set(legend) and "wall" in legend
+    # the trajectory plot: the estimate under the ATE's alignment lies on the ground truth
+    gt, est = specs["trajectory_0"]["data"]
+    gap = np.hypot(np.subtract(gt["x"], est["x"]), np.subtract(gt["y"], est["y"]))
+    assert gap.max() < 3 * metrics["ate_max_m"] + 1e-4, (gap.max(), metrics["ate_max_m"])
+    errors_mm = np.asarray(specs["trajectory_1"]["data"][0]["y"])
+    assert abs(np.sqrt(np.mean(errors_mm**2)) / 1000 - metrics["ate_rmse_m"]) < 1e-5  # the ATE's own errors
+    # metrics grouped, with units and a meaning
+    for group in ("geometry", "trajectory", "masks", "semantics", "timing"):
+        assert f"<h3>{group}</h3>" in text, group
+    assert "mm</td><td class='l m'>camera position error, RMS" in text
+    assert "Mesh, semantic labels and camera path" in text
     masks = cv2.imread(str(out / "report" / "masks_0.png"))[..., ::-1]
     w = masks.shape[1] // 3
     consistent = masks[:, 2 * w :].reshape(-1, 3)
@@ -38,6 +65,22 @@ def test_a_run_writes_a_report_whose_relative_links_resolve_and_whose_pictures_s
     assert np.mean([tuple(c) in palette for c in consistent[::37]]) > 0.99  # NYU40 colours only
     run = open_run(str(out))
     assert metrics["num_keyframes"] == run.open("segment")["keyframes"].shape[0]
+
+
+def test_a_run_without_semantic_steps_has_no_semantic_section_and_the_viewer_decimates(small_cfg, tmp_path):
+    from flows.report import write_run_report
+
+    out = tmp_path / "run"
+    reconstruct(small_cfg("segmenter=none"), str(out))
+    run = open_run(str(out))
+    write_run_report(run.store, run.refs, run.metrics, str(out), max_faces=2000)
+    text = (out / "report.html").read_text()
+    assert "semantic" not in text.split("<h2>Metrics</h2>")[0].lower()  # no semantic heading, legend, button or bars
+    assert "Mesh and camera path" in text and "Keyframes" not in text and "per_class" not in _plot_specs(text)
+    viewer = _plot_specs(text)["mesh_viewer"]["data"]
+    assert [t["name"] for t in viewer] == ["colour", "camera path"]
+    assert len(viewer[0]["i"]) <= 2000 < run.metrics["mesh_vertices"]
+    assert "segmenter=none" in text  # the steps not run, and why
 
 
 def test_the_point_splat_draws_nearer_points_over_farther_ones():
