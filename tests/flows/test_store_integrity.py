@@ -103,6 +103,15 @@ def test_verify_finds_a_truncated_and_a_swapped_chunk_and_removes_them(tmp_path,
     assert exit_clean.value.code == 0 and "1 ok, 0 damaged, 0 differs" in capsys.readouterr().out
 
 
+def test_an_fsspec_store_is_checked_and_verified_too():
+    store = ArtifactStore("memory://integrity-test/store")
+    ref = _frames_artifact(store)
+    chunk = store.path(ref.dataset, ref.scene, ref.step, ref.key) + "/depth/c/2/0/0"
+    store.fs.pipe_file(chunk, store.fs.cat_file(chunk)[:-3])
+    assert damaged_chunks(store, ref) == [f"array 'depth' chunk c/2/0/0: checksum mismatch ({len(store.fs.cat_file(chunk))} bytes)"]
+    assert [f.status for f in verify_store(store, remove=True)] == ["damaged"] and store.list() == []
+
+
 def test_verify_re_hashes_an_artifact_written_before_checksums_and_row_records(tmp_path, monkeypatch):
     monkeypatch.setattr(store_mod, "CHUNK_CHECKSUMS", False)
     store = ArtifactStore(str(tmp_path))
