@@ -42,7 +42,13 @@ NUM_LEVELS = 5  # encoder levels 0..4, tensor stride 2**l
 class MinkUNetConfig:
     """``planes``/``layers``: 8 entries, encoder stages 1..4 then decoder stages 5..8, as
     MinkowskiEngine's PLANES/LAYERS. ``extra_channels``: channels concatenated per encoder
-    level 0..4 (see module docstring)."""
+    level 0..4 (see module docstring). ``constant_input`` (beyond MinkowskiEngine, off by
+    default): a channel of ones is appended to the input features before the stem (which then
+    takes ``in_channels + 1``), so the stem's kernel sees the occupancy pattern itself. Without
+    it a voxel's occupancy only reaches the network multiplied by its (centred) colour: with
+    constant colour the stem's output is 0 everywhere, BatchNorm + ReLU keep it 0, and the
+    network cannot learn from geometry at all (``benchmarks/overfit.py``,
+    ``tests/nn/test_overfit.py``)."""
 
     in_channels: int = 3
     num_classes: int = 20
@@ -54,6 +60,7 @@ class MinkUNetConfig:
     extra_into_encoder: bool = False
     bn_momentum: float = 0.1
     head_extra_channels: int = 0
+    constant_input: bool = False
 
     def __post_init__(self) -> None:
         if len(self.planes) != 8 or len(self.layers) != 8:
@@ -142,7 +149,8 @@ class MinkUNet(nn.Module):
         p, n, e, m = cfg.planes, cfg.layers, cfg.extra_channels, cfg.bn_momentum
         into = cfg.extra_into_encoder
         self.relu = SparseReLU()
-        self.conv0p1s1 = SubMConv3d(cfg.in_channels, cfg.init_dim, cfg.stem_kernel)
+        self.conv0p1s1 = SubMConv3d(cfg.in_channels + int(cfg.constant_input), cfg.init_dim,
+                                    cfg.stem_kernel)
         self.bn0 = SparseBatchNorm(cfg.init_dim, momentum=m)
         # width of each encoder level's output as the decoder (skip) sees it
         enc = [cfg.init_dim, p[0], p[1], p[2], p[3]]
@@ -192,6 +200,8 @@ class MinkUNet(nn.Module):
         """Encoder outputs of levels 0..4 with ``extra`` concatenated (what the decoder sees)."""
         if x.stride != 1:
             raise ValueError(f"MinkUNet input must be at tensor stride 1, got {x.stride}")
+        if self.config.constant_input:
+            x = x.replace(torch.cat([x.feats, x.feats.new_ones((len(x), 1))], dim=1))
         out = self.relu(self.bn0(self.conv0p1s1(x)))
         levels = [self._fuse(0, out, extra)]
         for i in range(1, 5):

@@ -40,6 +40,7 @@ from tasks.nn.training_state import Progress, atomic_save, load_training_state, 
 VERSION = "1"
 STATE_FILE = "last.pt"
 METRICS_FILE = "metrics.csv"
+PLOT_FILE = "metrics.png"  # loss and mIoU per epoch, beside METRICS_FILE
 LR_SCHEDULES = ("constant", "poly", "cosine")
 METRIC_COLUMNS = ("epoch", "iterations", "train_loss", "train_miou", "train_macc", "val_miou",
                   "val_macc", "seconds")
@@ -96,7 +97,12 @@ class TrainParams:
     ``lr_schedule``: ``"constant"`` (the paper's fixed lr), ``"poly"`` (``lr (1 - i / T)**0.9``)
     or ``"cosine"`` (``lr (1 + cos(pi i / T)) / 2``), i the iteration, T = epochs x iterations
     per epoch; set before every step from (epoch, step) alone, so a resumed run stays
-    bit-identical (and, the schedule depending on it, must keep the epoch count)."""
+    bit-identical (and, the schedule depending on it, must keep the epoch count).
+    ``class_balance``: cross-entropy class weights ``f_c ** -class_balance`` from the training
+    scenes' voxel target frequencies ``f_c`` (0: unweighted, the paper; 0.5: inverse square
+    root; 1: inverse frequency), scaled so the voxel-weighted mean weight is 1 (``class_weights``).
+    Walls and floors are ~75 % of the synthetic rooms' voxels: unweighted, 200 iterations on 20
+    rooms fit them and little else (``benchmarks/overfit.py``)."""
 
     epochs: int = 10
     lr: float = 0.01
@@ -109,8 +115,11 @@ class TrainParams:
     progress: bool = True
     augment: Augment = field(default_factory=lambda: Augment())
     lr_schedule: str = "constant"
+    class_balance: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.class_balance < 0:
+            raise ValueError(f"class_balance must be >= 0, got {self.class_balance}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
 
@@ -125,6 +134,8 @@ class TrainParams:
         if self.lr_schedule == "constant":  # the identity of the runs before schedules
             d.pop("lr_schedule")
             d.pop("epochs")
+        if not self.class_balance:  # unweighted: the identity of the runs before weights
+            d.pop("class_balance")
         return d
 
     def lr_at(self, iteration: int, total: int) -> float:
@@ -386,6 +397,46 @@ def _identity(config: NetworkConfig, params: TrainParams, train: Sequence[SceneS
             "train_scenes": [s.name for s in train], "val_scenes": [s.name for s in val]}
 
 
+def class_weights(samples: Sequence[SceneSample], power: float) -> torch.Tensor | None:
+    """Cross-entropy weights (NUM_TRAIN_CLASSES,) ``f_c ** -power`` of the voxel target
+    frequencies ``f_c`` over ``samples`` (0 for absent classes), scaled so that
+    ``sum_c f_c w_c = 1``; None for ``power`` 0."""
+    if not power:
+        return None
+    counts = np.zeros(NUM_TRAIN_CLASSES)
+    for s in samples:
+        t = np.asarray(s.targets)
+        counts += np.bincount(t[(t >= 0) & (t < NUM_TRAIN_CLASSES)], minlength=NUM_TRAIN_CLASSES)
+    f = counts / max(counts.sum(), 1.0)
+    w = np.where(counts > 0, np.maximum(f, 1e-12) ** -float(power), 0.0)
+    return torch.as_tensor(w / max((w * f).sum(), 1e-12), dtype=torch.float32)
+
+
+def plot_metrics(table, path: str) -> None:
+    """Training / validation loss and mIoU per epoch as a PNG (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_loss, ax_iou) = plt.subplots(1, 2, figsize=(9, 3.5))
+    ep = table["epoch"]
+    ax_loss.plot(ep, table["train_loss"], "o-", label="train")
+    ax_loss.set(xlabel="epoch", ylabel="cross entropy", title="loss")
+    ax_iou.plot(ep, table["train_miou"], "o-", label="train (running, train mode)")
+    if table["val_miou"].notna().any():
+        ax_iou.plot(ep, table["val_miou"], "o-", label="val (eval mode)")
+    ax_iou.set(xlabel="epoch", ylabel="voxel mIoU", title="mIoU", ylim=(0, 1))
+    for ax in (ax_loss, ax_iou):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = f"{path}.partial-{os.getpid()}.png"
+    fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
 def _write_metrics(rows: list, out_dir: str):
     import pandas as pd
 
@@ -393,6 +444,7 @@ def _write_metrics(rows: list, out_dir: str):
     tmp = os.path.join(out_dir, f"{METRICS_FILE}.partial-{os.getpid()}")
     table.to_csv(tmp, index=False)
     os.replace(tmp, os.path.join(out_dir, METRICS_FILE))
+    plot_metrics(table, os.path.join(out_dir, PLOT_FILE))
     return table
 
 
@@ -427,6 +479,7 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
             progress = load_training_state(state_path, VERSION, identity, model, optimizer, gen)
             resumed_from = (progress.epoch, progress.step)
         n, b = len(train_scenes), max(1, params.batch_scenes)
+        weight = class_weights(train_scenes, params.class_balance)
         model.train()
         while progress.epoch < params.epochs:
             t0 = time.perf_counter() - progress.seconds
@@ -448,7 +501,7 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
                 for group in optimizer.param_groups:
                     group["lr"] = lr
                 logits = model(x, v, surface=surface_of(batch, model)).feats
-                loss = F.cross_entropy(logits, targets, ignore_index=IGNORE_INDEX)
+                loss = F.cross_entropy(logits, targets, weight=weight, ignore_index=IGNORE_INDEX)
                 optimizer.zero_grad(set_to_none=True)
                 value = loss.item()
                 if np.isfinite(value):  # NaN when every target of the batch is ignored
@@ -489,5 +542,5 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
 
 
 __all__ = ["Augment", "Keyframes", "LR_SCHEDULES", "METRIC_COLUMNS", "SceneSample", "TrainParams", "TrainResult",
-           "atomic_save", "augment_sample", "collate", "evaluate", "predict", "scene_views",
+           "atomic_save", "augment_sample", "class_weights", "collate", "evaluate", "plot_metrics", "predict", "scene_views",
            "surface_of", "train", "training_views", "voxel_confusion"]
