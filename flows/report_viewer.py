@@ -198,15 +198,16 @@ def trajectory_figures(traj: Mapping[str, Any]) -> list[dict]:
                  "x": e[:, 0].tolist(), "y": e[:, 1].tolist(), "line": {"color": "#1f5fbf", "width": 1.5},
                  "marker": {"size": 5, "color": colour, "colorscale": "Viridis", "showscale": True, "colorbar": {"title": {"text": title}}},
                  "customdata": frames, "hovertemplate": f"frame %{{customdata}}<br>{title} %{{marker.color}}<extra></extra>"})  # fmt: skip
-    head = ("ground truth and the estimate under the ATE's alignment" if gt is not None else "estimated camera path (no ground truth)")
-    top = {"data": data, "layout": {"title": {"text": f"top view: {head}", "font": {"size": 13}}, "margin": {"l": 50, "r": 10, "t": 40, "b": 40},
+    head = "ground truth, estimate ATE-aligned" if gt is not None else "estimated camera path"
+    top = {"data": data, "layout": {"title": {"text": f"top view: {head}", "font": {"size": 13}, "x": 0.01, "xanchor": "left"}, "margin": {"l": 50, "r": 10, "t": 40, "b": 40},
                                     "xaxis": {"title": {"text": "m"}}, "yaxis": {"title": {"text": "m"}, "scaleanchor": "x"},
                                     "legend": {"orientation": "h", "y": -0.15}}}  # fmt: skip
     figures = [top]
     if err is not None:
         figures.append({"data": [{"type": "scatter", "mode": "lines", "x": frames, "y": (err * 1000.0).round(3).tolist(), "name": "error",
                                   "line": {"color": "#1f5fbf"}}],
-                        "layout": {"title": {"text": f"position error per frame (ATE RMSE {traj['rmse'] * 1000:.2f} mm)", "font": {"size": 13}},
+                        "layout": {"title": {"text": f"position error per frame (ATE RMSE {traj['rmse'] * 1000:.2f} mm)", "font": {"size": 13},
+                                             "x": 0.01, "xanchor": "left"},
                                    "margin": {"l": 50, "r": 10, "t": 40, "b": 40}, "xaxis": {"title": {"text": "frame"}},
                                    "yaxis": {"title": {"text": "mm"}, "rangemode": "tozero"}}})  # fmt: skip
     return figures
