@@ -98,8 +98,28 @@ def load_scene(seed, args, timer):
     return dict(seed=seed, cam=cam, kfs=kfs, mesh=mesh, gt=gt, obs=obs)
 
 
+def coco_label_space():
+    """The NYU40 ids a COCO-80 detector can give through tasks/data/coco_to_nyu40.csv (8 of the
+    20 benchmark classes: no wall, floor, cabinet, window, curtain, ...)."""
+    from tasks.segmenter_model import read_class_map
+
+    ids = np.unique(read_class_map())
+    return ids[ids > 0]
+
+
+def keep_classes(seg, allowed):
+    """``seg`` with the detections of other classes removed (their pixels unlabelled), as a
+    detector with a smaller label space gives it."""
+    import dataclasses
+
+    drop = ~np.isin(np.asarray(seg.classes), allowed)
+    drop[0] = False
+    inst = np.where(drop[seg.instance_map], 0, seg.instance_map).astype(seg.instance_map.dtype)
+    return dataclasses.replace(seg, instance_map=inst, probability_map=np.where(inst > 0, seg.probability_map, 0).astype(np.float32))
+
+
 def evaluate(scenes, strength, timer, with_3d=True, fusion_modes=("count",), methods=METHODS,
-             prop: PropagationParams = PropagationParams(), methods_3d=None):
+             prop: PropagationParams = PropagationParams(), methods_3d=None, label_space=None):
     """Scores of ``methods`` at one strength: {method: {metric: value}}; 3D for ``methods_3d``
     (default: all of ``methods``)."""
     methods_3d = methods if methods_3d is None else methods_3d
@@ -116,9 +136,10 @@ def evaluate(scenes, strength, timer, with_3d=True, fusion_modes=("count",), met
             oracle = from_ground_truth(lab, ins)  # the simulator's input; GT stays out of the map
             oracles.append(oracle)
             r = timer.run("R_rgb simulated", sim.corrupt, oracle, dep, i).stripped()
+            r = r if label_space is None else keep_classes(r, label_space)
             raws.append(r)
             filts.append(timer.run("R* filter", filter_segmentation, r, dseg))
-        ins_ = [(f, k[3], k[4], r) for f, k, r in zip(filts, kfs, raws)]
+        ins_ = [(f, k[3], k[4], r, k[5]) for f, k, r in zip(filts, kfs, raws)]
         outs = {
             "paper": timer.run("map paper rules", lambda: list(propagate(ins_, cam, PropagationParams.paper())), n=len(kfs)),
             "online": timer.run("map online", lambda: list(propagate(ins_, cam, prop)), n=len(kfs)),
@@ -186,7 +207,7 @@ def profile_inconsistency(scenes, strength, methods=("online", "final"), prop: P
         cam, kfs = s["cam"], s["kfs"]
         oracles = [from_ground_truth(k[1], k[2]) for k in kfs]
         raws = [sim.corrupt(o, k[3], k[0]).stripped() for o, k in zip(oracles, kfs)]
-        ins_ = [(filter_segmentation(r, k[5]), k[3], k[4], r) for r, k in zip(raws, kfs)]
+        ins_ = [(filter_segmentation(r, k[5]), k[3], k[4], r, k[5]) for r, k in zip(raws, kfs)]
         outs = {"online": list(propagate(ins_, cam, prop)), "final": list(propagate(ins_, cam, prop, final_pass=True))}
         for k, (o, kf) in enumerate(zip(oracles, kfs)):
             pv = partial_view_scores(o.instance_map, kf[3])
@@ -290,6 +311,8 @@ def main() -> None:
     ap.add_argument("--no-3d", action="store_true", help="skip the mesh, label fusion and 3D scores")
     ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                     help="PropagationParams overrides for the online / final masks, e.g. view_discount=1.5")
+    ap.add_argument("--coco", action="store_true",
+                    help="the simulated detector keeps only the classes a COCO-80 model can give (no wall, floor, ...)")
     ap.add_argument("--profile", action="store_true",
                     help="only: where the inconsistency of the propagated masks comes from (class, view) at the default strength")
     args = ap.parse_args()
@@ -311,7 +334,11 @@ def main() -> None:
         print(f"total {time.perf_counter() - t0:.0f} s")
         return
     with_3d = not args.no_3d
-    res = evaluate(scenes, default, timer, with_3d, fusion_modes=("count", "bayes") if with_3d else (), methods=ALL, prop=prop)
+    space = coco_label_space() if args.coco else None
+    if args.coco:
+        print(f"COCO label space: the simulated detections keep NYU40 ids {space.tolist()}")
+    res = evaluate(scenes, default, timer, with_3d, fusion_modes=("count", "bayes") if with_3d else (), methods=ALL, prop=prop,
+                   label_space=space)
     print(f"\nAt the default strength {default} (2D pooled over {nkf} keyframes; %):")
     head = f"{'masks':<10}{'mIoU':>7}{'cover':>7}{'pixAcc':>7}{'consist':>8}{'switch':>7}{'inst':>5}"
     if with_3d:
@@ -337,7 +364,8 @@ def main() -> None:
     curve = {}
     for s in args.strengths:  # 3D from raw, filtered and the final propagated masks only (vote counting)
         curve[s] = res if s == default else evaluate(scenes, s, Timer(), with_3d=with_3d, methods=METHODS, prop=prop,
-                                                        fusion_modes=("count",) if with_3d else (), methods_3d=CURVE_3D)
+                                                        fusion_modes=("count",) if with_3d else (), methods_3d=CURVE_3D,
+                                                        label_space=space)
     print("\nStrength sweep (2D mIoU % / GT consistency % / ground-truth-free agreement %):")
     print(f"{'strength':<9}" + "".join(f"{m:>22}" for m in METHODS))
     for s, r in curve.items():

@@ -91,7 +91,7 @@ def time_mask_steps(cfg, res) -> dict[str, float]:
         filtered = segmenters.filter_segmentation(raw, dseg, filt)
         t["R* filter"] += time.perf_counter() - t1
         t["R_d geometric segmentation"] += t1 - t0
-        inputs.append((filtered, depth, poses[i], raw))
+        inputs.append((filtered, depth, poses[i], raw, dseg))
     t0 = time.perf_counter()
     list(semantic_map.propagate(inputs, cam, params))
     t["propagation (online)"] = time.perf_counter() - t0

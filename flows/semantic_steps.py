@@ -79,10 +79,11 @@ def compute_masks(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
             for k, i in enumerate(keys):
                 raw = read_segmentation(sg, k)
                 depth = fr["depth"][i]
-                filtered = segmenters.filter_segmentation(raw, geoseg.segment_depth(depth, cam, geo), filt)
+                segments = geoseg.segment_depth(depth, cam, geo)
+                filtered = segmenters.filter_segmentation(raw, segments, filt)
                 w.append("filtered_labels", k, filtered.label_map())
                 bar.update(1)
-                yield filtered, depth, poses[i], raw
+                yield filtered, depth, poses[i], raw, segments
 
     # The propagation reads segmentations, depth and poses only: never the frames' labels.
     for k, out in enumerate(semantic_map.propagate(keyframes(), cam, params, final_pass=final_pass)):

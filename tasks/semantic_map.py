@@ -87,6 +87,7 @@ class _View:
     iou: np.ndarray  # (n_obj, n)
     paint: np.ndarray  # ids of the output support
     pmap: np.ndarray  # per-pixel probability of the output support
+    segments: Optional[np.ndarray] = None  # R_d's geometric segment ids (H, W), 0 = none: what fill may paint
 
 
 class SemanticObjectMap:
@@ -98,7 +99,7 @@ class SemanticObjectMap:
         self._next_id = 1
         self.keyframes_seen = 0
 
-    def _view(self, seg: SegmentationResult, depth, pose, camera: PinholeCamera, raw) -> _View:
+    def _view(self, seg: SegmentationResult, depth, pose, camera: PinholeCamera, raw, segments=None) -> _View:
         P = self.params
         pose = check_pose(pose, "semantic_map")
         inst = np.asarray(seg.instance_map)
@@ -149,7 +150,8 @@ class SemanticObjectMap:
         paint, pmap = np.asarray(seg.instance_map), np.asarray(seg.probability_map, np.float32)
         if P.support == "detection" and raw is not None:
             paint, pmap = np.asarray(raw.instance_map), np.asarray(raw.probability_map, np.float32)
-        return _View(inst, classes, scores, eff, keys, ids, hit, pix_u, seg_area, seg_total, inter, iou, paint, pmap)
+        return _View(inst, classes, scores, eff, keys, ids, hit, pix_u, seg_area, seg_total, inter, iou, paint, pmap,
+                     None if segments is None else np.asarray(segments))
 
     def _with_unsupported(self, inst, raw_inst, valid, n):
         """R* plus, for each detection of which R* kept fewer than ``min_segment_px`` valid-depth
@@ -184,11 +186,12 @@ class SemanticObjectMap:
 
     # ------------------------------------------------------------------ online update
     def update(self, seg: SegmentationResult, depth: np.ndarray, pose: np.ndarray, camera: PinholeCamera,
-               raw: Optional[SegmentationResult] = None) -> ConsistentMasks:
+               raw: Optional[SegmentationResult] = None, segments: Optional[np.ndarray] = None) -> ConsistentMasks:
         """Fuse keyframe R* ``seg`` (depth float32 m, camera-to-world ``pose``, ``camera``; ``raw``
-        = the R_rgb it was filtered from) into the map; return its consistent masks."""
+        = the R_rgb it was filtered from; ``segments`` = R_d's segment ids, for ``fill_from_map``)
+        into the map; return its consistent masks."""
         P = self.params
-        v = self._view(seg, depth, pose, camera, raw)
+        v = self._view(seg, depth, pose, camera, raw, segments)
         out_cls, out_id, out_p = self._outputs(v)
         stats = dict(segments=0, matched=0, corrected=0, created=0, conflicts=0, merged=0, removed=0, filled_px=0)
         new: list[MapObject] = []
@@ -271,12 +274,12 @@ class SemanticObjectMap:
 
     # ------------------------------------------------------------------ final pass
     def relabel(self, seg: SegmentationResult, depth: np.ndarray, pose: np.ndarray, camera: PinholeCamera,
-                raw: Optional[SegmentationResult] = None) -> ConsistentMasks:
+                raw: Optional[SegmentationResult] = None, segments: Optional[np.ndarray] = None) -> ConsistentMasks:
         """A keyframe's consistent masks from the map as it is (not changed): each segment takes
         the class of its best-IoU object (else of an object containing > t_contain of it) among
         objects seen in >= ``min_observations`` keyframes, when that object is surer than it."""
         P = self.params
-        v = self._view(seg, depth, pose, camera, raw)
+        v = self._view(seg, depth, pose, camera, raw, segments)
         out_cls, out_id, out_p = self._outputs(v)
         stats = dict(segments=0, matched=0, corrected=0, created=0, conflicts=0, merged=0, removed=0, filled_px=0)
         ok = np.array([self.objects[oid].observations >= P.min_observations for oid in v.ids], bool)
@@ -353,15 +356,27 @@ class SemanticObjectMap:
             self._posterior(keep)
 
     def _fill(self, v: _View, labels, instances, probability) -> int:
-        """Unlabelled pixels in a confident object's re-projection take its class (the most
-        probable object where several overlap)."""
+        """Unlabelled pixels in a confident object's re-projection o_i^rp take its class (the most
+        probable object where several overlap): an object the detector missed in this view. With
+        R_d's segments given, only inside the geometric segments that o_i^rp covers for more than
+        ``fill_segment_share`` of their pixels (0: anywhere in o_i^rp): a 5 cm object voxel also holds the floor or wall
+        it stands against, and those segments are mostly outside the object."""
         free = (labels == 0) & (v.pix_u >= 0)
         best = np.zeros(labels.shape, np.float64)
+        seg = v.segments if self.params.fill_segment_share > 0 else None  # 0: the whole o_i^rp
+        n_seg = int(seg.max()) + 1 if seg is not None and seg.size else 0
+        seg_px = np.bincount(seg.ravel(), minlength=n_seg) if n_seg else None
         for r, oid in enumerate(v.ids):
             o = self.objects.get(oid)
             if o is None or o.probability <= self.params.t_p1:
                 continue
-            m = free & v.hit[r][np.maximum(v.pix_u, 0)] & (o.probability > best)
+            rp = v.hit[r][np.maximum(v.pix_u, 0)] & (v.pix_u >= 0)
+            if seg_px is not None:
+                share = np.bincount(seg[rp], minlength=n_seg) / np.maximum(seg_px, 1)
+                covered = share > self.params.fill_segment_share
+                covered[0] = False  # R_d's edges and invalid depth
+                rp &= covered[seg]
+            m = free & rp & (o.probability > best)
             labels[m], instances[m], probability[m], best[m] = o.label, o.id, o.probability, o.probability
         return int(np.count_nonzero(best > 0))
 
@@ -369,7 +384,7 @@ class SemanticObjectMap:
 def propagate(keyframes: Iterable[tuple], camera: PinholeCamera, params: PropagationParams = PropagationParams(),
               semantic_map: Optional[SemanticObjectMap] = None, final_pass: bool = False) -> Iterator[ConsistentMasks]:
     """Consistent masks of ``keyframes`` = iterable of (R*, depth (H, W) float32 m, camera-to-world
-    pose 4x4[, R_rgb]) in order. Online (``final_pass=False``): each keyframe's masks as the map
+    pose 4x4[, R_rgb[, R_d segment ids]]) in order. Online (``final_pass=False``): each keyframe's masks as the map
     stood after it. ``final_pass=True``: all keyframes are fused first (kept in memory), then
     each is relabelled with the final map. ``semantic_map`` (default: a fresh one) is updated
     in place so the caller can inspect it."""
@@ -377,10 +392,11 @@ def propagate(keyframes: Iterable[tuple], camera: PinholeCamera, params: Propaga
     kept = []
     for kf in keyframes:
         raw = kf[3] if len(kf) > 3 else None
-        masks = m.update(kf[0], kf[1], kf[2], camera, raw=raw)
+        segments = kf[4] if len(kf) > 4 else None
+        masks = m.update(kf[0], kf[1], kf[2], camera, raw=raw, segments=segments)
         if final_pass:
-            kept.append((kf[0], kf[1], kf[2], raw))
+            kept.append((kf[0], kf[1], kf[2], raw, segments))
         else:
             yield masks
-    for seg, depth, pose, raw in kept:
-        yield m.relabel(seg, depth, pose, camera, raw=raw)
+    for seg, depth, pose, raw, segments in kept:
+        yield m.relabel(seg, depth, pose, camera, raw=raw, segments=segments)

@@ -24,15 +24,20 @@ class PropagationParams:
     ``min_segment_px`` (20): smaller segments (valid-depth pixels in R*) never touch the map.
     The defaults of ``rule`` ("evidence"), ``view_discount`` (1), ``iou_domain`` ("known"),
     ``support`` ("detection"), ``unsupported`` ("detection"), ``stuff_classes`` and
-    ``t_create`` (0.2) and ``fill_from_map`` (True: on seeds 100-104 the final pass's 2D mIoU
-    59.7 -> 60.9, coverage 97.0 -> 99.4 %, consistency 95.7 -> 95.8 %, 3D 58.8 -> 58.7) are the
-    tuning on the synthetic benchmark (``benchmarks/masks.py``,
+    ``t_create`` (0.2), ``fill_from_map`` and ``fill_segment_share`` (0.5) are the tuning on the
+    synthetic benchmark (``benchmarks/masks.py``,
     seeds 100-104, simulated segmenter v1 at its default strength; see its printout).
     ``unsupported="detection"``: a detection that R* keeps fewer than ``min_segment_px``
     valid-depth pixels of (no geometric support: glass panes, thin chair legs, noisy depth)
     reaches the map through its R_rgb pixels with valid depth instead of being left out with
     its own class ("drop", the paper); with it, ``t_create`` 0.3 -> 0.2 lets objects seen only
     in partial views (a window the camera never sees whole) start from their best view.
+    ``fill_from_map`` / ``fill_segment_share`` were chosen on seeds 100-104 with the simulated
+    detector restricted to a COCO-80 label space (``benchmarks/masks.py --coco``, which labels ~23 %
+    of the pixels, as a COCO model does on real rooms): final-pass 2D mIoU 31.8 (no fill) / 32.5
+    (the whole o_i^rp) / 34.5 (share 0.25) / 34.6 (0.5), 3D 28.6 / 27.4 / 28.5 / 28.6; filling the
+    whole o_i^rp paints the surface around objects and costs 3D mIoU and AP50 (35.2 -> 26.3). With
+    the full label space: 59.7 / 60.9 / - / 60.5.
     ``PropagationParams.paper()`` gives the paper's rules as written (fixed classes, raw
     probabilities, plain IoU, masks on R*, unsupported detections dropped).
     """
@@ -58,6 +63,7 @@ class PropagationParams:
     min_known_share: float = 0.25
     support: str = "detection"  # "filtered" (paper) | "detection"
     fill_from_map: bool = True  # unlabelled pixels inside a confident object's o_i^rp take its class
+    fill_segment_share: float = 0.5  # ... only in R_d segments o_i^rp covers more of than this (0: anywhere)
     min_confirmations: int = 0  # corrections only by objects reconfirmed this often
     extend_on_correction: bool = False  # rule "paper"
     min_observations: int = 2  # final pass
@@ -69,6 +75,8 @@ class PropagationParams:
     def __post_init__(self) -> None:
         if self.voxel_size_m <= 0:
             raise ValueError(f"voxel_size_m must be positive, got {self.voxel_size_m}")
+        if not 0 <= self.fill_segment_share < 1:
+            raise ValueError(f"fill_segment_share must be in [0, 1), got {self.fill_segment_share}")
         if not (0 <= self.t_iou < 1 and 0 <= self.t_p2 and 0 <= self.t_p1 <= 1):
             raise ValueError("need 0 <= t_iou < 1, t_p2 >= 0 and 0 <= t_p1 <= 1")
         if not 0 < self.prob_gain <= 1 or self.weight_up < 0 or self.weight_down < 0:

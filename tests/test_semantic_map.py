@@ -196,3 +196,27 @@ def test_paper_rules_stay_the_papers():
         0.4, 0.9, 0.7, "paper", "drop", "filtered", 0.0)
     d = PropagationParams()
     assert (d.t_iou, d.t_p1, d.t_p2, d.unsupported, d.t_create) == (0.4, 0.9, 0.7, "detection", 0.2)
+
+
+def test_an_object_the_detector_missed_is_filled_from_the_map_inside_the_segments_it_covers():
+    """fill_from_map: a view where the detector found nothing still labels the confident object's
+    re-projection, but only inside R_d segments the re-projection mostly covers: its 5 cm voxels
+    also hold a rim of the surface around it, which belongs to another, larger segment."""
+    m = SemanticObjectMap(PropagationParams())
+    m.update(_seg([FULL + (L["sofa"], 0.97)]), DEPTH, _pose(), CAM)
+    (obj,) = m.objects.values()
+    assert obj.probability > PropagationParams().t_p1
+    v0, v1, u0, u1 = FULL
+    segments = np.full((120, 160), 2, np.int32)  # the wall around the object: one large segment
+    segments[v0 + 2:v1 - 2, u0 + 2:u1 - 2] = 1  # the object's own segment (R_d: a rim of edge pixels)
+    segments[v0:v0 + 2, u0:u1] = 0
+    missed = _seg([])  # the detector found nothing in this view
+    filled = m.update(missed, DEPTH, _pose(), CAM, segments=segments)
+    assert np.all(filled.labels[segments == 1] == L["sofa"]) and np.all(filled.instances[segments == 1] == obj.id)
+    assert not filled.labels[segments == 2].any() and not filled.labels[segments == 0].any()
+    # without the segments the whole re-projection is painted, the wall's rim included
+    loose = m.update(missed, DEPTH, _pose(), CAM)
+    assert (loose.labels[segments != 1] == L["sofa"]).sum() > 0
+    off = SemanticObjectMap(PropagationParams(fill_from_map=False))
+    off.update(_seg([FULL + (L["sofa"], 0.97)]), DEPTH, _pose(), CAM)
+    assert not off.update(missed, DEPTH, _pose(), CAM, segments=segments).labels.any()

@@ -11,6 +11,7 @@ unsupported: detection # detection (tuned): detections R* drops reach the map th
 t_create: 0.2          # rule evidence: discounted probability that starts an object (tuned)
 fill_from_map: true    # unlabelled pixels inside a confident map object's re-projection o_i^rp take
                        #   its class: objects the detector missed in a view (tuned)
+fill_segment_share: 0.5  # ... only inside R_d segments that o_i^rp covers more than this share of
 final_pass: true       # relabel every keyframe with the finished map (offline use)
 geometric:
   normal_smoothing_px: 3  # the module default 0 keeps ~11 % of pixels on noisy 320x240 depth
