@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
-from tasks.icp_kernels import OPTS  # first: it points numba's cache into the project
+from tasks.icp_kernels import OPTS, PAR_OPTS  # first: it points numba's cache into the project
 
 import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
@@ -238,7 +238,7 @@ def _mean_positive(a):
     return s / n if n > 0 else 0.0
 
 
-@njit(parallel=True, **OPTS)
+@njit(parallel=True, **PAR_OPTS)
 def downsample_gray(gray, out):
     """2x2 block mean of a float32 intensity image into ``out`` (H//2, W//2)."""
     h, w = out.shape
@@ -249,7 +249,7 @@ def downsample_gray(gray, out):
 
 
 
-@njit(parallel=True, **OPTS)
+@njit(parallel=True, **PAR_OPTS)
 def gradient_maps(gray, gx, gy):
     """Central-difference intensity gradients per pixel (0 on the border)."""
     h, w = gray.shape
@@ -264,7 +264,7 @@ def gradient_maps(gray, gx, gy):
 
 
 
-@njit(parallel=True, **OPTS)
+@njit(parallel=True, **PAR_OPTS)
 def vertex_normal_maps(depth, fx, fy, cx, cy, max_rel_jump, with_normals, V, N):
     """Back-projected points ``V`` and (``with_normals``) camera-facing unit normals ``N`` of a
     depth image; without normals, ``N`` is not touched.

@@ -17,7 +17,17 @@ kept in scalars, not an array: the accumulation then stays in registers.
 
 Compilation: the first call of each kernel compiles it (all of them: ~8-20 s on 2 cores); after
 that they load from the on-disk cache (``cache=True``, ~0.1 s each; where it lives:
-``tasks/__init__.py``).
+``tasks/__init__.py``). ``warm_up`` compiles (or loads) them on tiny inputs before a timed loop.
+
+Fast-math and the cache (numba 0.68): a ``parallel=True`` kernel compiled with ``fastmath=True``
+gives other bits when freshly compiled than when loaded from the cache (the prange body's
+fast-math code in the fresh process, not in the cached object): poses moved by ~5e-9 between a
+cold and a warm run, and mesh vertices with them. The parallel kernels therefore get only the
+flags that cannot change a finite result (``PAR_OPTS``: no NaN, no inf; no reassociation, FMA
+contraction or reciprocal), and cold and warm runs give the same bytes
+(``tests/test_numba_cache.py``). The serial kernels keep full fast-math: fresh and cached code
+agree there, and their reductions (``_sum_row``) vectorise only with reassociation; without any
+fast-math the tracker took ~20% more CPU per frame, with these flags about the same.
 """
 
 from __future__ import annotations
@@ -26,10 +36,12 @@ import numpy as np
 from numba import njit, prange
 
 NSUM = 33
-OPTS = dict(cache=True, fastmath=True, nogil=True)  # every kernel of the tracker
+OPTS = dict(cache=True, fastmath=True, nogil=True)  # the serial kernels of the tracker
+# The parallel ones: no flag that changes a finite result, so fresh and cached code agree (above).
+PAR_OPTS = dict(cache=True, fastmath={"nnan", "ninf"}, nogil=True)
 
 
-@njit(parallel=True, **OPTS)
+@njit(parallel=True, **PAR_OPTS)
 def icp_normal_equations(
     srcV, srcN, n_shift, refV, refN, fx, fy, cx, cy, T, max_dist, min_normal_cos, huber, weight_power, stride, rows_out
 ):
@@ -199,7 +211,7 @@ def _sum_row(J, k, out):
 
 
 
-@njit(parallel=True, **OPTS)
+@njit(parallel=True, **PAR_OPTS)
 def photometric_normal_equations(
     srcV, srcI, refV, refI, refGx, refGy, fx, fy, cx, cy, T, max_depth_diff, huber, min_gradient, stride, rows_out
 ):

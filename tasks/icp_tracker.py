@@ -73,7 +73,7 @@ from tasks.relocalisation import Features, RelocalisationParams
 from tasks import relocalisation as reloc
 from tasks.tracking import TrackingResult, rotation_deg
 
-VERSION = "7"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
+VERSION = "8"  # 2: relocalisation of lost frames (on by default), loop closure (off by default)
 # 3: old keyframes keep coarse pyramid levels only (relocalisation's ICP check runs on them);
 #    free-space and measured-velocity deviation checks (frames that slid along a symmetric surface)
 # 4: convergence_eps 2e-4, depth-only levels in one compiled call (icp_kernels.icp_gauss_newton),
@@ -84,6 +84,8 @@ VERSION = "7"  # 2: relocalisation of lost frames (on by default), loop closure 
 #    in two passes (a different summation order); free-space share on every 2nd pixel of 160x120
 # 7: keyframe ORB features made at the first relocalisation that needs them, from the grey image
 #    and millimetre depth (relocalisation.lazy_features)
+# 8: the parallel kernels without value-changing fast-math (icp_kernels.PAR_OPTS): cold and warm
+#    numba caches give the same poses
 
 
 @dataclass(frozen=True)
