@@ -55,7 +55,24 @@ class SceneContext:
         if self.progress and frame_progress_mode(self.cfg) == "log":
             every = OmegaConf.select(self.cfg, "runner.progress_log_s", default=10.0)
             return LogProgress(total, f"[{self.scene}] {what}", float(10.0 if every is None else every))
-        return tqdm(total=total, desc=f"{self.scene} {what}", unit="frame", disable=not self.progress, leave=False, mininterval=1.0)
+        return KeptBar(total=total, desc=f"{self.scene} {what}", unit="frame", disable=not self.progress, leave=False, mininterval=1.0)
+
+
+class KeptBar(tqdm):
+    """A tqdm bar that leaves one line on the ``semrecon`` logger when it closes, "[room0000] tsdf
+    150/150 frames, 5.9 s, 26 fps": the bar itself vanishes (``leave=False``, so bars of several
+    scenes do not pile up), the record of the step's progress stays on the console and in the log."""
+
+    def close(self) -> None:
+        if self.disable or getattr(self, "_kept", False):
+            return super().close()
+        self._kept = True
+        n, total, elapsed = self.n, self.total, self.format_dict.get("elapsed", 0.0)
+        desc = self.desc.rstrip(": ")
+        super().close()
+        rate = f", {n / elapsed:.0f} fps" if elapsed > 0.05 and n else ""
+        scene, _, what = desc.partition(" ")
+        log.info("[%s] %s %d/%d frames, %.1f s%s", scene, what, n, total or n, elapsed, rate)
 
 
 def in_worker_process() -> bool:
