@@ -42,11 +42,17 @@ def _check(cfg: DictConfig, config_name: str, command: str) -> None:
 def run_app(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    from flows.cli_console import first_line, run_with_console
+
+    out = HydraConfig.get().runtime.output_dir
+    try:
+        print(first_line(cfg, out), flush=True)  # before the checks and the heavy imports (torch, Open3D, Prefect)
+    except Exception:  # noqa: BLE001  (a config the checks below refuse by name)
+        pass
     _check(cfg, "config", "run")
     from flows.reconstruct import run_scene, summary_lines
 
-    out = HydraConfig.get().runtime.output_dir
-    metrics = run_scene(cfg, out)
+    metrics = run_with_console(cfg, out, run_scene)
     for line in summary_lines(metrics, out):
         print(line, flush=True)
 

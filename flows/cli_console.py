@@ -1,0 +1,159 @@
+"""What ``semrecon run`` says on the terminal: a first line before the heavy imports (what runs, on
+which data, where the outputs go), an overall step counter on the step lines, and on failure one
+or two lines (step, scene, cause) with the path of the log that holds the full traceback.
+
+Prefect logs a failing task's traceback through its own loggers, and then the flow's, onto the
+console. Here Prefect's loggers write to the run's log file instead (Hydra's ``cli.log`` in the
+output folder), so the terminal gets the short report only.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import traceback
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+log = logging.getLogger("semrecon")
+
+
+def first_line(cfg: DictConfig, output_dir: str) -> str:
+    """\"semrecon run: synthetic/room0000, 150 frames 640x480, tracker=icp, segmenter=simulated,
+    prefect -> outputs/runs/...": from the config alone (no frame read, nothing heavy imported)."""
+    d = cfg.dataset
+    try:
+        from flows.datasets import scene_id
+
+        scene = scene_id(d)
+    except (ValueError, KeyError, TypeError):
+        scene = str(d.get("scene") or "?")
+    where = f" ({d.root})" if d.get("root") else ""
+    frames = f", {d.num_frames} frames" if d.get("num_frames") is not None else ""
+    size = f" {d.width}x{d.height}" if d.get("width") and d.get("height") and d.name == "synthetic" else ""
+    net = "network" if OmegaConf.select(cfg, "network.checkpoint") else "no network"
+    return (f"semrecon run: {d.name}/{scene}{where}{frames}{size}, tracker={cfg.tracker.method}, segmenter={cfg.segmenter.backend}, "
+            f"{net}, orchestrator={cfg.runner.orchestrator} -> {output_dir}")  # fmt: skip
+
+
+def planned_steps(cfg: DictConfig) -> int:
+    """The steps this config plans at most: 4 geometry steps, the semantic ones unless
+    segmenter=none, the network's with a checkpoint (a scene without labels may run fewer: the
+    run's "not run:" lines say which)."""
+    from flows.semantic_steps import SEMANTIC_STEPS
+    from flows.steps import GEOMETRY_STEPS
+
+    n = len(GEOMETRY_STEPS)
+    if str(cfg.segmenter.backend) != "none":
+        n += len(SEMANTIC_STEPS)
+        if OmegaConf.select(cfg, "network.checkpoint") is not None:
+            from flows.network_steps import network_steps
+
+            try:
+                n += len(network_steps(cfg))
+            except (OSError, ValueError, KeyError):
+                pass  # the run itself names the checkpoint's problem
+    return n
+
+
+class StepCounter(logging.Filter):
+    """Prefixes the step lines of ``flows.steps.run_step`` ("[room0000] poses computed in 2.6 s")
+    with "[k/n]"; other records pass unchanged."""
+
+    def __init__(self, total: int):
+        super().__init__()
+        self.total, self.done = total, 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = str(record.msg)
+        if msg.startswith("[%s] %-6s ") and (" computed in " in msg or " cached " in msg):
+            self.done += 1
+            record.msg = f"[{self.done}/{max(self.total, self.done)}] " + msg
+        return True
+
+
+def log_file(output_dir: str) -> str:
+    """The run's log: Hydra's file handler on the root logger (``<output>/cli.log``), else ``<output>/semrecon.log``."""
+    for h in logging.getLogger().handlers:
+        if isinstance(h, logging.FileHandler):
+            return h.baseFilename
+    return os.path.join(output_dir, "semrecon.log")
+
+
+def prefect_logs_to_file(path: str) -> None:
+    """Import Prefect (its logging set-up replaces the root logger's handlers), then give the root
+    its previous handlers back and send Prefect's records to ``path`` only, not to the terminal."""
+    root = logging.getLogger()
+    before = list(root.handlers)
+    import prefect  # noqa: F401  (runs prefect.logging.configuration.setup_logging)
+
+    for h in list(root.handlers):
+        if h not in before:
+            root.removeHandler(h)
+    for h in before:
+        if h not in root.handlers:
+            root.addHandler(h)
+    handler = next((h for h in before if isinstance(h, logging.FileHandler) and h.baseFilename == path), None)
+    if handler is None:
+        handler = logging.FileHandler(path)
+        handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] %(message)s"))
+    prefect_logger = logging.getLogger("prefect")
+    for h in list(prefect_logger.handlers):
+        prefect_logger.removeHandler(h)
+    prefect_logger.addHandler(handler)
+    prefect_logger.propagate = False
+
+
+def failed_step(exc: BaseException) -> str | None:
+    """The name of the step whose ``run_step`` frame the traceback of ``exc`` (or its causes) passes."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        tb, name = exc.__traceback__, None
+        while tb is not None:
+            if tb.tb_frame.f_code.co_name == "run_step" and "step" in tb.tb_frame.f_locals:
+                name = getattr(tb.tb_frame.f_locals["step"], "name", name)
+            tb = tb.tb_next
+        if name:
+            return name
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def report_failure(exc: BaseException, cfg: DictConfig, output_dir: str) -> list[str]:
+    """Write the full traceback to the run's log; return the short lines for the terminal."""
+    path = log_file(output_dir)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "a") as f:
+        f.write("semrecon run failed:\n" + "".join(traceback.format_exception(exc)))
+    step = failed_step(exc)
+    try:
+        from flows.datasets import scene_id
+
+        scene = f"{cfg.dataset.name}/{scene_id(cfg.dataset)}"
+    except (ValueError, KeyError, TypeError):
+        scene = str(cfg.dataset.name)
+    cause = f"{type(exc).__name__}: {exc}".strip()
+    first = cause.splitlines()[0] if cause else type(exc).__name__
+    if len(first) > 400:
+        first = first[:400] + " ..."
+    return [f"semrecon run failed{f' in step {step}' if step else ''} ({scene}): {first}", f"full traceback: {path}"]
+
+
+def run_with_console(cfg: DictConfig, output_dir: str, run: Any) -> Any:
+    """``run(cfg, output_dir)`` with the console of this module (after ``first_line``): the step
+    counter, Prefect's records in the log file, and a failure reported in 2 lines, exit status 1."""
+    counter = StepCounter(planned_steps(cfg))
+    log.addFilter(counter)
+    try:
+        if cfg.runner.orchestrator == "prefect":
+            prefect_logs_to_file(log_file(output_dir))
+        return run(cfg, output_dir)
+    except Exception as e:  # noqa: BLE001  (every failure gets the short report and the log)
+        for line in report_failure(e, cfg, output_dir):
+            print(line, file=sys.stderr, flush=True)
+        raise SystemExit(1) from None
+    finally:
+        log.removeFilter(counter)
