@@ -27,6 +27,8 @@ train:
   lr_schedule: constant      # constant (the paper) | poly (lr (1 - i/T)^0.9) | cosine, over T = all
                              # iterations; a non-constant schedule ties a resumed run to train.epochs
   momentum: 0.9
+  class_balance: 0.0         # cross-entropy class weights proportional to frequency^-b (0: unweighted;
+                             # wall + floor are ~76 % of the voxels: benchmarks/overfit.py)
   weight_decay: 0.0001
   batch_scenes: 1            # scenes per iteration
   num_views: 5               # random keyframes per scene per iteration (spread ones at evaluation)

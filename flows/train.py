@@ -106,7 +106,8 @@ def train_params(t: DictConfig) -> TrainParams:
                        batch_scenes=int(t.batch_scenes), seed=int(t.seed),
                        checkpoint_every=int(t.checkpoint_every), progress=bool(t.progress),
                        augment=augment_params(t.get("augment")),
-                       lr_schedule=str(t.get("lr_schedule", "constant")))
+                       lr_schedule=str(t.get("lr_schedule", "constant")),
+                       class_balance=float(t.get("class_balance", 0.0)))
 
 
 @dataclass
