@@ -103,7 +103,7 @@ class Page:
         self.call("Input.dispatchMouseEvent", type="mouseReleased", x=x + dx, y=y + dy, button="left", clickCount=1)
 
     def screenshot(self, clip: dict | None = None, full_page: bool = False) -> bytes:
-        params = {"format": "png", "captureBeyondViewport": full_page}
+        params = {"format": "png", "captureBeyondViewport": bool(full_page or clip)}
         if full_page:
             h = self.evaluate("document.documentElement.scrollHeight")
             w = self.evaluate("document.documentElement.scrollWidth")

@@ -44,14 +44,10 @@ def _wait_drawn(page: Page, box: dict, timeout_s: float = 60.0) -> np.ndarray:
 def _open_report(out, shots, name):
     with Page(f"file://{out}/report.html", width=1400, height=1000) as page:
         assert page.evaluate("typeof Plotly") == "object"  # the bundled plotly.min.js loaded from disk
-        box = page.evaluate(VIEWER_BOX)
-        page.evaluate(f"window.scrollTo(0,{box['y'] - 10})")
-        box = page.evaluate(VIEWER_BOX)
-        box = {**box, "x": box["x"] - page.evaluate("window.scrollX"), "y": box["y"] - page.evaluate("window.scrollY")}
+        box = page.evaluate(VIEWER_BOX)  # page coordinates; the page stays scrolled to its top, where the viewer is
+        assert box["y"] + box["height"] < 1000, box
         before = _wait_drawn(page, box)
-        page.evaluate("window.scrollTo(0,0)")
         (shots / f"{name}_page.png").write_bytes(page.screenshot(full_page=True))
-        page.evaluate(f"window.scrollTo(0,{page.evaluate(VIEWER_BOX)['y'] - 10})")
         (shots / f"{name}_viewer.png").write_bytes(page.screenshot(clip=box))
         assert _drawn_share(before) > 0.02, "the viewer region is blank"
         page.drag(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2, 220, 40)
