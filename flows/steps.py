@@ -240,16 +240,15 @@ def compute_frames(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artif
     invalid_gt: list[dict] = []
     on_bad = ctx.cfg.dataset.get("on_bad_frame", "error")
     with ctx.bar(n, "frames") as bar:
-        for i in range(n):
+        # Each frame is read (rendered, decoded) and checked in prefetch's thread while this one
+        # stores the previous frame: the two overlap on two cores.
+        for i, frame, checked, err in frames_task.prefetch(frames_task.read_checked_frames(seq), size=2):
             bar.update(1)
-            try:
-                frame = seq[i]
-                checked = frames_task.check_frame(seq, frame)
-            except (ValueError, FileNotFoundError, OSError) as e:
+            if err is not None:
                 if on_bad != "skip":
-                    raise
-                log.warning("[%s] skipping frame %d: %s", ctx.scene, i, e)
-                skipped.append({"frame": i, "reason": str(e)})
+                    raise err
+                log.warning("[%s] skipping frame %d: %s", ctx.scene, i, err)
+                skipped.append({"frame": i, "reason": str(err)})
                 continue
             if checked.problem:
                 log.warning("[%s] skipping frame %d (%s): %s", ctx.scene, i, frame.source, checked.problem)

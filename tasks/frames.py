@@ -109,6 +109,25 @@ def check_frame(seq: RGBDSequence, frame: Frame) -> CheckedFrame:
     return CheckedFrame(color, depth, gt_pose, labels, instances, problem, pose_problem)
 
 
+READ_ERRORS = (ValueError, FileNotFoundError, OSError)
+
+
+def read_checked_frames(seq: RGBDSequence) -> Iterator[tuple[int, Optional[Frame], Optional[CheckedFrame], Optional[Exception]]]:
+    """``(i, frame, check_frame(seq, frame), None)`` for every frame of ``seq`` in order, or
+    ``(i, None, None, error)`` where reading or checking frame i raised one of ``READ_ERRORS``
+    (the caller decides whether that ends the run or skips the frame). Made to run inside
+    ``prefetch``: a frame is read, rendered and checked in its thread while the caller stores
+    the previous one."""
+    for i in range(len(seq)):
+        try:
+            frame = seq[i]
+            checked = check_frame(seq, frame)
+        except READ_ERRORS as e:
+            yield i, None, None, e
+            continue
+        yield i, frame, checked, None
+
+
 def prefetch(items: Iterable[T], size: int = 4, stats: Optional[dict] = None) -> Iterator[T]:
     """``items`` read ahead in a background thread, at most ``size`` items ahead (bounded memory).
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
 
 import numpy as np
 import pytest
@@ -55,6 +56,43 @@ def test_frame_is_identical_whatever_the_order_of_access():
         seq[i]
     assert _frames_equal(first, seq[4])
     assert _frames_equal(seq[4], seq[4])
+
+
+# Frame hashes made by the NumPy renderer that the compiled kernels replaced (tasks.synthetic
+# VERSION "1"): the frames' bytes are part of the generator's contract (cached artifacts, the
+# checkpoint's training rooms). Seed 1 sees glass (the IR-dropout blobs draw), seed 2 does not.
+# Key: (seed, width, height, num_frames, noise, frame); the camera path depends on num_frames.
+GOLDEN_FRAMES = {
+    (1, 160, 120, 30, True, 0): "9d77af033e53a50975211fd9",
+    (1, 160, 120, 30, True, 1): "ef72132396a167e026dbd611",
+    (2, 160, 120, 30, True, 0): "83f959eed5948ddfd8907844",
+    (2, 160, 120, 30, True, 1): "5df41c6937d43ddea35f1bfa",
+    (0, 320, 240, 10, False, 0): "5521e4442e2a4174a056f042",
+    (0, 640, 480, 8, True, 0): "bcd0f693018ece807b962d51",
+}
+
+
+def _frame_hash(f) -> str:
+    h = hashlib.blake2b(digest_size=12)
+    for k in ("color", "depth", "labels", "instances", "pose"):
+        a = np.ascontiguousarray(getattr(f, k))
+        h.update(a.dtype.str.encode() + str(a.shape).encode() + a.tobytes())
+    return h.hexdigest()
+
+
+def test_frames_keep_their_bytes():
+    for (seed, w, h, n, noise, i), want in GOLDEN_FRAMES.items():
+        seq = open_synthetic_sequence(SyntheticConfig(seed=seed, width=w, height=h, num_frames=n, noise=noise))
+        assert _frame_hash(seq[i]) == want, f"seed {seed} {w}x{h} noise={noise} frame {i}: bytes changed (bump tasks.synthetic.VERSION)"
+
+
+def test_frame_does_not_depend_on_the_shading_split(monkeypatch):
+    import tasks.synthetic.render as render
+
+    cfg = SyntheticConfig(seed=1, num_frames=1, width=320, height=240)
+    split = open_synthetic_sequence(cfg)[0]
+    monkeypatch.setattr(render, "_POOL_SIZE", 1)
+    assert _frames_equal(split, open_synthetic_sequence(cfg)[0])
 
 
 # ---------------------------------------------------------------- layout

@@ -32,7 +32,8 @@ import numpy as np
 import open3d as o3d
 
 from tasks.camera import PinholeCamera
-from tasks.synthetic.appearance import to_uint8
+from tasks.synthetic import render_kernels as kernels
+from tasks.synthetic.appearance import _FLAT, _ROW, TEX_SIZE
 from tasks.synthetic.scene import Scene, SceneMesh, scene_mesh
 
 INVALID = np.iinfo(np.uint32).max
@@ -41,8 +42,8 @@ _POOL: ThreadPoolExecutor | None = None
 
 
 def _pool() -> ThreadPoolExecutor:
-    """Threads for the per-pixel shading (numpy releases the GIL; the result does not depend on
-    the split)."""
+    """Threads for the per-pixel shading (the kernel releases the GIL; the result does not depend
+    on the split)."""
     global _POOL
     if _POOL is None:
         _POOL = ThreadPoolExecutor(_POOL_SIZE, thread_name_prefix="synthetic-shade")
@@ -96,6 +97,8 @@ class SceneRenderer:
         attr = np.column_stack([uv[:, 0], uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0], sh[:, 0], sh[:, 1] - sh[:, 0], sh[:, 2] - sh[:, 0]])
         self.face_attr = np.vstack([attr, np.zeros((1, 9))]).astype(np.float32)  # last row: "no hit" (shade 0)
         self.face_mat = np.append(self.face_mat, np.int32(0))
+        # IR dropout of each face's material; the "no hit" entry drops nothing
+        self.face_ir = np.append(self.table.ir_dropout[m.face_material], np.float32(0)).astype(np.float32)
         self.tint = np.asarray(scene.lighting.tint, np.float32)
         v, u = np.mgrid[0 : camera.height, 0 : camera.width]
         self.dirs = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(u.shape)], -1).reshape(-1, 3).astype(np.float32)
@@ -107,91 +110,71 @@ class SceneRenderer:
         rays = np.empty((len(self.dirs), 6), np.float32)
         rays[:, :3] = t
         rays[:, 3:] = self.dirs @ R.T.astype(np.float32)
-        out = self.rs.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
+        out = self.rs.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)  # no copy
         return rays, {k: out[k].numpy() for k in ("t_hit", "primitive_ids", "primitive_uvs", "primitive_normals")}
 
     def render(self, T_wc: np.ndarray, rng: np.random.Generator | None = None) -> Render:
         """Colour, depth, labels and instances at pose ``T_wc``; ``rng`` None = no noise."""
         cam = self.camera
         shape = (cam.height, cam.width)
-        rays, hit = self._cast(np.asarray(T_wc, dtype=np.float64))
-        prim = hit["primitive_ids"].astype(np.int64)
-        valid = prim != INVALID
-        prim_s = np.where(valid, prim, len(self.faces))  # the appended "none" entry
-        labels = np.take(self.face_label, prim_s).reshape(shape)
-        inst = np.take(self.face_inst, prim_s).reshape(shape)
-        z = np.where(valid, hit["t_hit"], np.inf).astype(np.float32)
-
-        # every pixel is shaded (a miss reads the appended all-zero face: black), in contiguous
-        # halves on two threads: no fancy-index scatter
-        n = len(prim)
-        color = np.empty((n, 3), np.float32)
-        bary = hit["primitive_uvs"]
-        cuts = np.linspace(0, n, _POOL_SIZE + 1).astype(int) if n > 20000 else np.array([0, n])
-
-        def shade(k: int) -> None:
-            a, b = cuts[k], cuts[k + 1]
-            color[a:b] = self._albedo_shaded(prim_s[a:b], bary[a:b])
-
-        list(_pool().map(shade, range(len(cuts) - 1)))
-        if rng is not None and self.sensor.color_noise_std > 0:
-            color += rng.standard_normal(color.shape, dtype=np.float32) * np.float32(self.sensor.color_noise_std / 255.0)
-        color = to_uint8(color).reshape(shape + (3,))
-
-        depth = z.copy()
-        if rng is not None:
-            depth = self._noisy_depth(np.asarray(T_wc, dtype=np.float64), z, rays, hit, prim, valid, rng)
-        depth = depth.reshape(shape)
+        T_wc = np.asarray(T_wc, dtype=np.float64)
+        rays, hit = self._cast(T_wc)
+        n = len(rays)
+        color = np.empty((n, 3), np.uint8)
+        labels = np.empty(n, np.uint16)
+        inst = np.empty(n, np.int32)
+        z = np.empty(n, np.float32)
+        valid = np.empty(n, bool)
+        ir_drop = np.empty(n, np.float32)
         s = self.sensor
-        depth = np.where(np.isfinite(depth) & (depth >= s.min_depth_m) & (depth <= s.max_depth_m), depth, 0.0).astype(np.float32)
-        return Render(color, depth, labels, inst, z.reshape(shape))
+        # colour noise first: the draws' order is part of the frames' bytes (colour, then depth)
+        if rng is not None and s.color_noise_std > 0:
+            noise = rng.standard_normal((n, 3), dtype=np.float32)
+        else:
+            noise = np.empty((0, 3), np.float32)
+        t = self.table
+        args = (hit["primitive_ids"], hit["t_hit"], hit["primitive_uvs"], self.face_attr, self.face_mat, self.face_label,
+                self.face_inst, self.face_ir, len(self.faces), t.base, t.delta, t.tex_offset, t.half_amount, t.texels_per_m,
+                _FLAT, TEX_SIZE - 1, _ROW, self.tint, noise, np.float32(s.color_noise_std / 255.0),
+                color, labels, inst, z, valid, ir_drop)  # fmt: skip
+        # every pixel is shaded (a miss reads the appended all-zero face: black), in contiguous
+        # parts on the pool's threads (the kernel releases the GIL; the result does not depend
+        # on the split)
+        cuts = np.linspace(0, n, _POOL_SIZE + 1).astype(int) if n > 20000 else np.array([0, n])
+        list(_pool().map(lambda k: kernels.shade_pixels(cuts[k], cuts[k + 1], *args), range(len(cuts) - 1)))
+        if rng is not None:
+            depth = self._noisy_depth(T_wc, z, valid, ir_drop, rays, hit, rng)
+        else:
+            depth = np.where(np.isfinite(z) & (z >= s.min_depth_m) & (z <= s.max_depth_m), z, 0.0).astype(np.float32)
+        return Render(color.reshape(shape + (3,)), depth.reshape(shape), labels.reshape(shape), inst.reshape(shape), z.reshape(shape))
 
-    def _albedo_shaded(self, pv: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Colour of hits on faces ``pv`` at barycentric coordinates ``b``: texture at the
-        interpolated uv times the interpolated vertex shading. One row gather per hit from the
-        packed per-face table (np.take: several times faster than fancy indexing)."""
-        a = np.take(self.face_attr, pv, axis=0)
-        w1, w2 = b[:, 0:1], b[:, 1:2]
-        uv = a[:, 0:2] + a[:, 2:4] * w1 + a[:, 4:6] * w2
-        sh = a[:, 6] + a[:, 7] * w1[:, 0] + a[:, 8] * w2[:, 0]
-        return self.table.albedo(np.take(self.face_mat, pv), uv) * (sh[:, None] * self.tint)
-
-    def _noisy_depth(self, T_wc, z, rays, hit, prim, valid, rng) -> np.ndarray:
+    def _noisy_depth(self, T_wc, z, valid, ir_drop, rays, hit, rng) -> np.ndarray:
+        """The sensor's depth (the module docstring's model) of the exact z-depth ``z``, range
+        limits applied."""
         s, cam = self.sensor, self.camera
         H, W = cam.height, cam.width
         n = len(z)
-        keep = valid.copy()
         r = rng.random((3, n), dtype=np.float32)
-        # grazing incidence
         d = rays[:, 3:]
-        nrm = hit["primitive_normals"]
-        cos = np.abs(nrm[:, 0] * d[:, 0] + nrm[:, 1] * d[:, 1] + nrm[:, 2] * d[:, 2]) * self.inv_norm
-        c0, c1 = np.cos(np.radians(s.grazing_deg[0])), np.cos(np.radians(s.grazing_deg[1]))
-        keep &= r[0] >= np.clip((c0 - cos) / (c0 - c1), 0.0, 1.0)
-        # depth discontinuities: neighbours whose depths differ by more than 4 % plus what a
-        # surface seen at 70 deg incidence changes over one pixel (so slanted planes are no edges)
+        # grazing incidence and depth discontinuities: neighbours whose depths differ by more
+        # than 4 % plus what a surface seen at 70 deg incidence changes over one pixel (so
+        # slanted planes are no edges); jumps drop with p = 0.6, the ring around them with 0.2
         fb = self.f_native * s.baseline_m
-        zv = np.where(valid, z, np.float32(1e9))
-        zi = zv.reshape(H, W)
+        c0, c1 = np.cos(np.radians(s.grazing_deg[0])), np.cos(np.radians(s.grazing_deg[1]))
         rel = np.float32(s.edge_jump_rel + np.tan(np.radians(70.0)) / cam.fx)
-        jump = np.zeros((H, W), bool)
-        dx = np.abs(np.diff(zi, axis=1)) > rel * np.minimum(zi[:, 1:], zi[:, :-1])
-        dy = np.abs(np.diff(zi, axis=0)) > rel * np.minimum(zi[1:], zi[:-1])
-        jump[:, 1:] |= dx
-        jump[:, :-1] |= dx
-        jump[1:] |= dy
-        jump[:-1] |= dy
-        ju8 = jump.astype(np.uint8)
-        ring = cv2.dilate(ju8, np.ones((3, 3), np.uint8)).astype(bool) & ~jump
-        re = r[1].reshape(H, W)
-        keep &= ~((jump & (re < 0.6)) | (ring & (re < 0.2))).ravel()
+        jump = np.empty((H, W), np.uint8)
+        ring = np.empty((H, W), bool)
+        z_min = kernels.depth_edges(z.reshape(H, W), valid.reshape(H, W), rel, jump, ring)
+        keep = np.empty(n, bool)
+        kernels.keep_mask(valid, hit["primitive_normals"], d, self.inv_norm, float(c0), float(c1), r[0], r[1],
+                          jump.reshape(-1), ring.reshape(-1), np.float32(0.6), np.float32(0.2), keep)  # fmt: skip
         # projector shadows: the ray from the projector (baseline along the camera's x) to the
         # point hits something first. A shadow lies along the image row within fb / z_near
         # pixels of a depth edge, so only pixels that near an edge are tested.
         if jump.any():
-            z_near = max(float(zv[valid].min()), s.min_depth_m) if valid.any() else 1.0
+            z_near = max(float(z_min), s.min_depth_m) if np.isfinite(z_min) else 1.0
             reach = int(np.ceil(fb / z_near * W / 640.0)) + 1
-            near = cv2.dilate(ju8, np.ones((1, 2 * reach + 1), np.uint8)).astype(bool).ravel() & valid
+            near = cv2.dilate(jump, np.ones((1, 2 * reach + 1), np.uint8)).astype(bool).ravel() & valid
             idx = np.flatnonzero(near)
             origin = T_wc[:3, 3].astype(np.float32)
             proj = (T_wc[:3, 3] + s.baseline_m * T_wc[:3, 0]).astype(np.float32)
@@ -200,19 +183,15 @@ class SceneRenderer:
             srays[:, 3:] = origin - proj + np.take(z, idx)[:, None] * np.take(d, idx, axis=0)
             occl = self.rs.test_occlusions(o3d.core.Tensor(srays), tnear=0.0, tfar=0.995, nthreads=self.nthreads).numpy()
             keep[idx[occl]] = False
-        # glass and other IR-dark materials: blobs of missing depth; speckle
-        p_drop = np.zeros(n, np.float32)
-        vidx = np.flatnonzero(valid)
-        p_drop[vidx] = np.take(self.table.ir_dropout, np.take(self.face_mat, np.take(prim, vidx)))  # noqa: E501
-        if p_drop.any():
+        # glass and other IR-dark materials: blobs of missing depth
+        blob = np.empty(0, np.float32)
+        if ir_drop.any():
             coarse = rng.random((max(2, H // 12), max(2, W // 12))).astype(np.float32)
             blob = cv2.resize(coarse, (W, H), interpolation=cv2.INTER_LINEAR).ravel()
-            keep &= ~(blob < p_drop)
-        keep &= r[2] >= s.speckle
-        # axial noise and disparity quantisation
-        zz = np.where(valid, z, 1.0).astype(np.float32)
-        dd = fb / zz + rng.standard_normal(n, dtype=np.float32) * s.axial_std(zz) * (fb / zz**2)
+        # speckle, axial noise and disparity quantisation, range
+        g = rng.standard_normal(n, dtype=np.float32)
         q = s.disparity_subpixel
-        dq = np.maximum(np.round(dd * q) / q, 1.0 / q)
-        out = fb / dq
-        return np.where(keep, out, 0.0).astype(np.float32)
+        out = np.empty(n, np.float32)
+        kernels.sensor_depth(z, valid, keep, blob, ir_drop, r[2], np.float32(s.speckle), g, np.float32(fb), np.float32(q),
+                             np.float32(1.0 / q), np.float32(s.min_depth_m), np.float32(s.max_depth_m), out)  # fmt: skip
+        return out
