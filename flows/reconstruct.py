@@ -159,12 +159,12 @@ def run_scene(cfg: DictConfig, output_dir: str) -> dict[str, Any]:
         container = OmegaConf.to_container(cfg, resolve=True)
         flow = reconstruct_scene_flow()
         _quiet_prefect()
-        if cfg.runner.get("prefect_api_url"):  # a standing server; else Prefect's ephemeral one
-            from flows.prefect_api import prefect_api
+        from flows.prefect_api import prefect_api
 
-            with prefect_api(cfg.runner.prefect_api_url):
-                return flow(container, output_dir)
-        return flow(container, output_dir)
+        # A standing server, or our ephemeral one: retried at start-up, gone with this process even
+        # when it is SIGKILLed (Prefect's own outlived its run), its failure names the remedy.
+        with prefect_api(cfg.runner.get("prefect_api_url")):
+            return flow(container, output_dir)
     if cfg.runner.orchestrator != "none":
         raise ValueError(f"runner.orchestrator must be 'prefect' or 'none', got {cfg.runner.orchestrator!r}")
     return reconstruct(cfg, output_dir).metrics
