@@ -10,9 +10,11 @@ halve the ATE of Open3D's defaults (10, 5, 3).
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Optional
+from typing import Callable, Iterable, Iterator, Optional
 
 import numpy as np
 
@@ -34,6 +36,10 @@ class OdometryParams:
     min_fitness: float = 0.3  # below: the frame is lost (too few inlier correspondences)
     max_jump_m: float = 0.25  # a correction this far from the constant-velocity prediction is lost too
     reanchor_after: int = 3  # lost this many frames in a row: restart tracking from the current frame
+    # Open3D's OpenMP threads while it tracks (0: all cores). Unset, OpenMP takes every core, and
+    # on a loaded 2-core machine that ran at 0.8 fps; one thread leaves the other core to mapping,
+    # as tracker.icp.num_threads does.
+    num_threads: int = 1
 
 
 @dataclass
@@ -51,6 +57,26 @@ class TrackingResult:
 def rotation_deg(T: np.ndarray) -> float:
     """Rotation angle in degrees of a 4x4 pose or its 3x3 rotation block."""
     return float(np.degrees(rotation_angle(T[:3, :3])))
+
+
+@contextlib.contextmanager
+def openmp_threads(n: int) -> Iterator[None]:
+    """OpenMP's thread count for parallel regions started from this thread (Open3D's kernels:
+    ``omp_get_max_threads`` sizes them) set to ``n`` (0: all cores), and restored after. The
+    setting is per calling thread. Nothing happens where no libgomp is loaded."""
+    if n < 0:
+        raise ValueError(f"tracker.odometry.num_threads must be >= 0 (0: all cores), got {n}")
+    try:
+        gomp = ctypes.CDLL("libgomp.so.1")  # the soname Open3D links: the copy already loaded
+    except OSError:
+        yield
+        return
+    before = gomp.omp_get_max_threads()
+    gomp.omp_set_num_threads(n if n > 0 else gomp.omp_get_num_procs())
+    try:
+        yield
+    finally:
+        gomp.omp_set_num_threads(before)
 
 
 def track_rgbd_odometry(
@@ -97,49 +123,50 @@ def track_rgbd_odometry(
     ref_img, ref_pose = None, None
     prev_pose, velocity = None, np.eye(4)  # velocity: last frame-to-frame motion (camera frame)
     streak = 0  # frames lost in a row
-    for i, (valid, color, depth) in enumerate(frames):
-        t0 = time.perf_counter()
-        if valid:
-            img = rgbd(color, depth)
-            if ref_img is None:
-                pose, fit = np.eye(4), 1.0
-            else:
-                predicted = prev_pose @ velocity
-                init = np.linalg.inv(ref_pose) @ predicted  # current -> reference
-                try:
-                    res = odo.rgbd_odometry_multi_scale(
-                        img, ref_img, K, o3d.core.Tensor(np.ascontiguousarray(init, dtype=np.float64)), 1.0,
-                        params.depth_max, criteria, method, loss,
-                    )  # fmt: skip
-                    T_ref_cur = res.transformation.numpy().astype(np.float64)
-                    pose, fit = ref_pose @ T_ref_cur, float(res.fitness)
-                except RuntimeError:  # Open3D raises on a singular system (nothing to register)
-                    pose, fit = np.full((4, 4), np.nan), 0.0
-                jump = np.linalg.norm(pose[:3, 3] - predicted[:3, 3]) if np.all(np.isfinite(pose)) else np.inf
-                if fit < params.min_fitness or jump > params.max_jump_m:
-                    # Lost: keep the prediction and flag it (never silently wrong: the flag reaches
-                    # metrics.json). The next frames are tried against the last good reference;
-                    # after `reanchor_after` lost frames in a row tracking restarts from here.
-                    pose, lost[i] = predicted, True
-            streak = streak + 1 if lost[i] else 0
-            if prev_pose is not None and not lost[i]:
-                velocity = np.linalg.inv(prev_pose) @ pose
-            elif lost[i]:
-                velocity = np.eye(4)
-            rel = np.linalg.inv(ref_pose) @ pose if ref_pose is not None else None
-            if (
-                rel is None
-                or streak >= params.reanchor_after
-                or (not lost[i] and np.linalg.norm(rel[:3, 3]) > params.keyframe_translation_m)
-                or (not lost[i] and rotation_deg(rel) > params.keyframe_rotation_deg)
-            ):
-                ref_img, ref_pose = img, pose
-            poses[i], fitness[i], prev_pose = pose, fit, pose
-        seconds[i] = time.perf_counter() - t0
-        if on_frame is not None and valid:
-            on_frame(i, poses[i], color, depth)
-        if progress:
-            progress(1)
+    with openmp_threads(params.num_threads):
+        for i, (valid, color, depth) in enumerate(frames):
+            t0 = time.perf_counter()
+            if valid:
+                img = rgbd(color, depth)
+                if ref_img is None:
+                    pose, fit = np.eye(4), 1.0
+                else:
+                    predicted = prev_pose @ velocity
+                    init = np.linalg.inv(ref_pose) @ predicted  # current -> reference
+                    try:
+                        res = odo.rgbd_odometry_multi_scale(
+                            img, ref_img, K, o3d.core.Tensor(np.ascontiguousarray(init, dtype=np.float64)), 1.0,
+                            params.depth_max, criteria, method, loss,
+                        )  # fmt: skip
+                        T_ref_cur = res.transformation.numpy().astype(np.float64)
+                        pose, fit = ref_pose @ T_ref_cur, float(res.fitness)
+                    except RuntimeError:  # Open3D raises on a singular system (nothing to register)
+                        pose, fit = np.full((4, 4), np.nan), 0.0
+                    jump = np.linalg.norm(pose[:3, 3] - predicted[:3, 3]) if np.all(np.isfinite(pose)) else np.inf
+                    if fit < params.min_fitness or jump > params.max_jump_m:
+                        # Lost: keep the prediction and flag it (never silently wrong: the flag reaches
+                        # metrics.json). The next frames are tried against the last good reference;
+                        # after `reanchor_after` lost frames in a row tracking restarts from here.
+                        pose, lost[i] = predicted, True
+                streak = streak + 1 if lost[i] else 0
+                if prev_pose is not None and not lost[i]:
+                    velocity = np.linalg.inv(prev_pose) @ pose
+                elif lost[i]:
+                    velocity = np.eye(4)
+                rel = np.linalg.inv(ref_pose) @ pose if ref_pose is not None else None
+                if (
+                    rel is None
+                    or streak >= params.reanchor_after
+                    or (not lost[i] and np.linalg.norm(rel[:3, 3]) > params.keyframe_translation_m)
+                    or (not lost[i] and rotation_deg(rel) > params.keyframe_rotation_deg)
+                ):
+                    ref_img, ref_pose = img, pose
+                poses[i], fitness[i], prev_pose = pose, fit, pose
+            seconds[i] = time.perf_counter() - t0
+            if on_frame is not None and valid:
+                on_frame(i, poses[i], color, depth)
+            if progress:
+                progress(1)
     if ref_img is None:
         raise ValueError("tracking: the sequence has no valid frame to start from")
     return TrackingResult(poses, lost, seconds, fitness)

@@ -11,3 +11,4 @@ odometry:
   min_fitness: 0.3
   max_jump_m: 0.25
   reanchor_after: 3          # lost this many frames in a row: restart from the current frame
+  num_threads: 1             # Open3D OpenMP threads while tracking (0: all cores; unset, all cores ran at 0.8 fps under load)
