@@ -1,15 +1,19 @@
 """Thin wiring: the artifact store, cached steps, Prefect flows and the ``semrecon`` command line.
 
-Prefect is configured here, before anything imports it, to run offline and quietly: its home inside
-the project, analytics off, and an ephemeral-server start-up timeout that holds on 2 cores
-(DESIGN.md measured 7-15 s per start, the first one past Prefect's default 20 s).
+Prefect is configured here, before anything imports it, to run offline and quietly: its home (run
+history database, profiles) in the user's data folder, ``$XDG_DATA_HOME/semrecon/prefect``
+(``~/.local/share/semrecon/prefect``), not in the checkout, so an installed package or a read-only
+checkout runs; analytics off; and an ephemeral-server start-up timeout that holds on 2 cores
+(DESIGN.md measured 7-15 s per start, the first one past Prefect's default 20 s). A variable
+already set wins.
 """
 
 import os as _os
 
-_ROOT = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
+from tasks import user_data_dir as _user_data_dir
+
 for _k, _v in {
-    "PREFECT_HOME": _os.path.join(_ROOT, ".prefect"),
+    "PREFECT_HOME": _os.environ.get("PREFECT_HOME") or _user_data_dir("prefect"),
     "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "90",
     "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
     "DO_NOT_TRACK": "1",
