@@ -3,8 +3,10 @@
 Runs ``flows.steps.compute_frames`` on ``dataset=synthetic`` (150 frames at 640x480 by default)
 into a throw-away store twice:
 
-1. under cProfile, serially (the read-ahead thread and the renderer's shading threads run inline,
-   so that the profiler sees their work), timed in process CPU seconds: the table of parts
+1. under cProfile, serially (the read-ahead and rendering threads and the renderer's shading
+   threads run inline, so that the profiler sees their work), timed in process CPU seconds
+   (all threads: Open3D's and zarr's own threads count to the part that waits on them): the
+   table of parts
    (cumulative CPU seconds of the named functions and their share of the step);
 2. as the flow runs it, unprofiled: the step's wall time and CPU time (user + sys, all threads).
 
@@ -97,13 +99,17 @@ def main() -> None:
     _run_step(OmegaConf.merge(cfg, {"dataset": {"num_frames": 2}}), scene, None)
 
     # 1. the profiled, serial run
-    prefetch, pool = frames_task.prefetch, render._pool
+    prefetch, pool, reads = frames_task.prefetch, render._pool, getattr(frames_task, "read_checked_frames", None)
     frames_task.prefetch = lambda items, size=4, stats=None: iter(items)
+    if reads is not None:  # the versions that read frames on threads
+        frames_task.read_checked_frames = lambda seq, workers=1: reads(seq, 1)
     render._pool = lambda: _Inline()
     prof = cProfile.Profile(time.process_time)
     load0 = os.getloadavg()[0]
     wall_p, cpu_p, digest_p = _run_step(cfg, scene, prof)
     frames_task.prefetch, render._pool = prefetch, pool
+    if reads is not None:
+        frames_task.read_checked_frames = reads
     # 2. the step as the flow runs it
     load1 = os.getloadavg()[0]
     wall, cpu, digest = _run_step(cfg, scene, None)

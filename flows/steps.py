@@ -241,8 +241,12 @@ def compute_frames(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artif
     on_bad = ctx.cfg.dataset.get("on_bad_frame", "error")
     with ctx.bar(n, "frames") as bar:
         # Each frame is read (rendered, decoded) and checked in prefetch's thread while this one
-        # stores the previous frame: the two overlap on two cores.
-        for i, frame, checked, err in frames_task.prefetch(frames_task.read_checked_frames(seq), size=2):
+        # stores the previous frame: the two overlap on two cores. The synthetic renderer's
+        # frames are independent and its renderer thread-safe, so two are rendered at once (one
+        # ray-casts while the other shades); the readers of files read one at a time.
+        workers = 2 if seq.dataset == "synthetic" else 1
+        reads = frames_task.read_checked_frames(seq, workers)
+        for i, frame, checked, err in frames_task.prefetch(reads, size=2):
             bar.update(1)
             if err is not None:
                 if on_bad != "skip":

@@ -7,9 +7,11 @@ Why the depth camera: tracking and TSDF fusion need depth at full fidelity; colo
 
 from __future__ import annotations
 
+import collections
 import queue
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Iterable, Iterator, Optional, TypeVar
 
@@ -112,20 +114,33 @@ def check_frame(seq: RGBDSequence, frame: Frame) -> CheckedFrame:
 READ_ERRORS = (ValueError, FileNotFoundError, OSError)
 
 
-def read_checked_frames(seq: RGBDSequence) -> Iterator[tuple[int, Optional[Frame], Optional[CheckedFrame], Optional[Exception]]]:
+def _read_checked(seq: RGBDSequence, i: int) -> tuple[int, Optional[Frame], Optional[CheckedFrame], Optional[Exception]]:
+    try:
+        frame = seq[i]
+        return i, frame, check_frame(seq, frame), None
+    except READ_ERRORS as e:
+        return i, None, None, e
+
+
+def read_checked_frames(seq: RGBDSequence, workers: int = 1) -> Iterator[tuple[int, Optional[Frame], Optional[CheckedFrame], Optional[Exception]]]:
     """``(i, frame, check_frame(seq, frame), None)`` for every frame of ``seq`` in order, or
     ``(i, None, None, error)`` where reading or checking frame i raised one of ``READ_ERRORS``
     (the caller decides whether that ends the run or skips the frame). Made to run inside
     ``prefetch``: a frame is read, rendered and checked in its thread while the caller stores
-    the previous one."""
-    for i in range(len(seq)):
-        try:
-            frame = seq[i]
-            checked = check_frame(seq, frame)
-        except READ_ERRORS as e:
-            yield i, None, None, e
-            continue
-        yield i, frame, checked, None
+    the previous one. ``workers`` > 1 reads that many frames at once on threads (at most
+    ``workers`` ahead of the one yielded), for sequences whose frames may be read concurrently."""
+    if workers <= 1:
+        for i in range(len(seq)):
+            yield _read_checked(seq, i)
+        return
+    with ThreadPoolExecutor(workers, thread_name_prefix="frames") as pool:
+        pending: collections.deque = collections.deque()
+        for i in range(len(seq)):
+            pending.append(pool.submit(_read_checked, seq, i))
+            if len(pending) >= workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
 
 
 def prefetch(items: Iterable[T], size: int = 4, stats: Optional[dict] = None) -> Iterator[T]:

@@ -95,6 +95,18 @@ def test_frame_does_not_depend_on_the_shading_split(monkeypatch):
     assert _frames_equal(split, open_synthetic_sequence(cfg)[0])
 
 
+def test_frames_read_two_at_once_are_the_frames_in_order():
+    from tasks.frames import read_checked_frames
+
+    cfg = SyntheticConfig(seed=2, num_frames=5, **SMALL)
+    seq = open_synthetic_sequence(cfg)
+    got = list(read_checked_frames(open_synthetic_sequence(cfg), workers=2))
+    assert [i for i, *_ in got] == list(range(5)) and all(err is None for *_, err in got)
+    for i, frame, checked, _ in got:
+        assert _frames_equal(frame, seq[i]), f"frame {i} differs when read on two threads"
+        assert np.array_equal(checked.depth, frame.depth)
+
+
 # ---------------------------------------------------------------- layout
 
 

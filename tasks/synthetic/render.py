@@ -24,6 +24,7 @@ noise on, Gaussian sensor noise of ``color_noise_std`` 8-bit levels.
 
 from __future__ import annotations
 
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -39,15 +40,17 @@ from tasks.synthetic.scene import Scene, SceneMesh, scene_mesh
 INVALID = np.iinfo(np.uint32).max
 _POOL_SIZE = 2
 _POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
 
 
 def _pool() -> ThreadPoolExecutor:
     """Threads for the per-pixel shading (the kernel releases the GIL; the result does not depend
     on the split)."""
     global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(_POOL_SIZE, thread_name_prefix="synthetic-shade")
-    return _POOL
+    with _POOL_LOCK:  # frames may be rendered on several threads at once
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(_POOL_SIZE, thread_name_prefix="synthetic-shade")
+        return _POOL
 
 
 @dataclass(frozen=True)
