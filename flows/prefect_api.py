@@ -12,9 +12,10 @@ uvicorn child (~230 MB) running under PID 1, and four runs started side by side 
 failed with "Timed out while attempting to connect to ephemeral Prefect API server", with no
 remedy named; a server that exits at start-up (a port taken, a locked database) is waited on for
 the whole timeout. Here the same uvicorn command is started so that it dies with this process
-(``spawn_tied_to_this_process``: a parent-death signal, and a watchdog on the parent's pid), an
-early exit is retried at once on another port, a start that times out is retried, and the last
-failure names ``runner.prefect_api_url``.
+(``spawn_tied_to_this_process``: a parent-death signal, and a watchdog on the parent's pid), a
+live server is waited on three times Prefect's timeout (``ephemeral_api_url``: slow under load is
+not dead), one that exits is started again at once on another port, and the failure names
+``runner.prefect_api_url``.
 
 One server shared by all runs of a user (started by the first, found by the others) was not
 chosen: it must outlive the run that started it, which is what "no child outlives its run" rules
@@ -36,7 +37,7 @@ import threading
 import time
 from typing import Iterator, Sequence
 
-ATTEMPTS = 3  # server starts tried before giving up (each: PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS)
+ATTEMPTS = 3  # server starts tried, and the wait in units of PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS
 
 REMEDY = (
     "Start a standing server once (`prefect server start`, or `prefect server start --port 4200 "
@@ -46,7 +47,9 @@ REMEDY = (
 
 
 class PrefectStartupError(RuntimeError):
-    pass
+    def __init__(self, message: str, exited: bool = False):
+        super().__init__(message)
+        self.exited = exited  # the server process ended (rather than not answering in time)
 
 
 # Run in the child before the real command (by exec, so the pid stays): the kernel sends SIGKILL
@@ -141,7 +144,8 @@ class EphemeralServer:
                 self._spawn()
                 continue
             if code is not None:
-                raise PrefectStartupError(f"Prefect's API server exited with code {code} while starting: {self._output()}")
+                raise PrefectStartupError(f"Prefect's API server exited with code {code} while starting: {self._output()}",
+                                          exited=True)  # fmt: skip
             try:
                 if httpx.get(f"{self.api_url}/health", timeout=5).status_code == 200:
                     return
@@ -170,29 +174,40 @@ _server_lock = threading.Lock()
 
 
 def ephemeral_api_url(attempts: int = ATTEMPTS) -> str:
-    """The URL of this process's ephemeral server, started on first use (``attempts`` tries of
-    ``PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS`` each) and stopped when the process exits."""
+    """The URL of this process's ephemeral server, started on first use and stopped when the
+    process exits.
+
+    A server that is alive is waited on for ``attempts`` x ``PREFECT_SERVER_EPHEMERAL_STARTUP_
+    TIMEOUT_SECONDS`` in all (270 s by default), never restarted: four servers starting at once on
+    one database on 2 loaded cores (load 8-11) each answered after ~3 min, and a restart after 90 s
+    only started over (all four failed three times). A server that exits is started again at once,
+    up to ``attempts`` times."""
     global _server
     with _server_lock:
         if _server is not None and _server.process is not None and _server.process.poll() is None:
             return _server.api_url
         timeout = float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90"))
+        budget = attempts * timeout
+        deadline = time.monotonic() + budget
         errors = []
         for attempt in range(attempts):
             server = EphemeralServer()
             try:
-                server.start(timeout)
+                server.start(max(deadline - time.monotonic(), 0.0))
             except PrefectStartupError as e:
                 server.stop()
                 errors.append(f"try {attempt + 1}: {e}")
-                if attempt + 1 < attempts:
-                    time.sleep(random.uniform(1.0, 3.0) * (attempt + 1))  # runs started together spread out
+                if not e.exited or time.monotonic() >= deadline:
+                    break  # alive but silent for the whole budget: another start would not be faster
+                time.sleep(random.uniform(1.0, 3.0))  # runs started together spread out
                 continue
             _server = server
             atexit.register(server.stop)
             return server.api_url
-        raise PrefectStartupError(f"Prefect's ephemeral API server did not start in {attempts} tries "
-                                  f"({timeout:.0f} s each). {REMEDY}\n" + "\n".join(errors))  # fmt: skip
+        raise PrefectStartupError(
+            f"Prefect's ephemeral API server did not start within {budget:.0f} s ({len(errors)} tries; "
+            f"{attempts} x PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS={timeout:.0f}). {REMEDY}\n" + "\n".join(errors)
+        )
 
 
 @contextlib.contextmanager

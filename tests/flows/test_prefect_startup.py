@@ -107,13 +107,14 @@ def test_a_server_that_exits_at_start_is_retried_and_the_error_names_the_remedy(
     assert "try 1: " in msg and "try 2: " in msg and msg.count("exited with code 7") == 2  # seen exiting, not waited out
 
 
-def test_a_server_that_does_not_answer_in_time_is_stopped_and_retried(monkeypatch):
+def test_a_live_server_is_waited_on_not_restarted_and_stopped_when_the_wait_ends(monkeypatch):
     monkeypatch.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "0.01")  # less than its imports take
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     with pytest.raises(prefect_api.PrefectStartupError) as err:
         prefect_api.ephemeral_api_url(attempts=2)
-    assert "did not start in 2 tries" in str(err.value) and "runner.prefect_api_url=" in str(err.value)
-    assert str(err.value).count("did not answer") == 2
+    msg = str(err.value)
+    assert "did not start within 0 s (1 tries; 2 x PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS=0)" in msg
+    assert "runner.prefect_api_url=" in msg and msg.count("did not answer") == 1  # one server, waited on
     assert not [p for p in _children(os.getpid(), "uvicorn") if _alive(p)]  # every try's server stopped
 
 
