@@ -58,6 +58,7 @@ RANGES: dict[str, Check] = {
     "tracker.method": one_of("icp", "rgbd_odometry", "groundtruth", "file"),
     "tracker.max_difference_s": positive,
     "tracker.icp.depth_max_m": positive, "tracker.icp.huber_m": positive, "tracker.icp.num_threads": integer(0),
+    "tracker.odometry.num_threads": integer(0),
     "tracker.odometry.scale": interval(0.0, 1.0), "tracker.odometry.depth_max": positive,
     "tracker.odometry.method": one_of("hybrid", "point_to_plane", "intensity"),
     "keyframes.mode": one_of("motion", "every_n"), "keyframes.every_n": integer(1),

@@ -122,6 +122,7 @@ def write_run_outputs(
         "tracking_lost_frames": int(po.attrs["lost_frames"]),
         "tracking_relocalised_frames": int(po.attrs.get("relocalised_frames", 0)),
         "tracking_loop_closures": int(po.attrs.get("loop_closures", 0)),
+        "tracking_compile_seconds": po.attrs["timings"].get("compile_seconds"),  # numba, before the timed loop
         "tsdf_integrated_frames": int(ts.attrs["num_integrated"]),
         "mesh_vertices": int(ts["vertices"].shape[0]),
         **dict(sc.attrs["metrics"]),

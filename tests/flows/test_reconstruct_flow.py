@@ -39,6 +39,7 @@ def test_changing_the_voxel_size_recomputes_tsdf_and_score_but_not_the_poses(sma
         "labels": False, "mask_agreement": False,
     }  # fmt: skip
     assert a["steps"]["poses"]["uri"] == b["steps"]["poses"]["uri"]
+    assert a["tracking_compile_seconds"] >= 0  # numba's compile or cache load, apart from the tracking fps
     assert a["steps"]["tsdf"]["uri"] != b["steps"]["tsdf"]["uri"]
     assert b["mesh_vertices"] < a["mesh_vertices"]
 

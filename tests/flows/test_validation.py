@@ -80,6 +80,7 @@ def test_values_out_of_range_name_the_option():
     assert problems("tsdf.voxel_size=-0.02") == ["tsdf.voxel_size=-0.02: must be a positive number"]
     assert problems("keyframes.mode=sometimes") == ["keyframes.mode='sometimes': must be one of motion, every_n"]
     assert problems("tsdf.voxel_size=abc")[0].startswith("tsdf.voxel_size='abc'")
+    assert problems("tracker=rgbd_odometry", "tracker.odometry.num_threads=-1")[0].startswith("tracker.odometry.num_threads=-1")
 
 
 def test_the_dataclasses_own_checks_run_up_front_and_name_the_group():
