@@ -100,6 +100,7 @@ def test_a_server_that_exits_at_start_is_retried_and_the_error_names_the_remedy(
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
     monkeypatch.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "600")
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    monkeypatch.setattr(prefect_api, "_server", None)  # not the server an earlier test of this process started
     with pytest.raises(prefect_api.PrefectStartupError) as err:
         prefect_api.ephemeral_api_url(attempts=2)
     msg = str(err.value)
@@ -110,12 +111,14 @@ def test_a_server_that_exits_at_start_is_retried_and_the_error_names_the_remedy(
 def test_a_live_server_is_waited_on_not_restarted_and_stopped_when_the_wait_ends(monkeypatch):
     monkeypatch.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "0.01")  # less than its imports take
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    monkeypatch.setattr(prefect_api, "_server", None)
+    before = set(_children(os.getpid(), "uvicorn"))  # an earlier test's server of this process
     with pytest.raises(prefect_api.PrefectStartupError) as err:
         prefect_api.ephemeral_api_url(attempts=2)
     msg = str(err.value)
     assert "did not start within 0 s (1 tries; 2 x PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS=0)" in msg
     assert "runner.prefect_api_url=" in msg and msg.count("did not answer") == 1  # one server, waited on
-    assert not [p for p in _children(os.getpid(), "uvicorn") if _alive(p)]  # every try's server stopped
+    assert not [p for p in set(_children(os.getpid(), "uvicorn")) - before if _alive(p)]  # every try's server stopped
 
 
 @pytest.mark.slow
