@@ -172,6 +172,20 @@ def ply_triangles(faces, path: Path | str = "") -> np.ndarray:
     return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
 
 
+def read_ply_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict]:
+    """A PLY mesh: vertices (N, 3) float64, triangles (M, 3) int64 (polygons fan-split), vertex
+    colours (N, 3) uint8 or None, and every vertex property by name (labels, ids, ...)."""
+    path = Path(path)
+    ply = read_ply(path)
+    v = ply.get("vertex", {})
+    if not all(k in v for k in "xyz"):
+        raise ValueError(f"{path}: vertices have no x, y, z properties")
+    verts = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
+    faces = ply_triangles(ply.get("face", {}).get("vertex_indices", np.zeros((0, 3))), path)
+    colors = np.stack([v[c] for c in ("red", "green", "blue")], 1).astype(np.uint8) if "red" in v else None
+    return verts, faces, colors, v
+
+
 def read_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (N, 3) float64, triangles (M, 3) int64) of a Wavefront OBJ file."""
     path = Path(path)

@@ -29,7 +29,7 @@ import numpy as np
 from tasks.camera import PinholeCamera, check_pose
 from tasks.io import _common as C
 from tasks.io.images import read_color, read_depth
-from tasks.io.meshfiles import ply_triangles, read_ply
+from tasks.io.meshfiles import read_ply_mesh
 from tasks.sequence import Frame, RGBDSequence, SceneGroundTruth
 
 NICE_SLAM_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
@@ -71,15 +71,9 @@ def read_replica_ground_truth(path: str | Path) -> SceneGroundTruth:
     """The mesh of a NICE-SLAM ``<scene>_mesh.ply`` (vertices in metres, world frame; polygons
     fan-split into triangles) as unlabelled scene ground truth."""
     path = Path(path)
-    ply = read_ply(path)
-    v = ply.get("vertex", {})
-    if not all(k in v for k in "xyz"):
-        raise ValueError(f"{path}: vertices have no x, y, z properties")
-    verts = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
-    faces = ply_triangles(ply.get("face", {}).get("vertex_indices", np.zeros((0, 3))), path)
+    verts, faces, colors, _ = read_ply_mesh(path)
     if len(faces) and (faces.min() < 0 or faces.max() >= len(verts)):
         raise ValueError(f"{path}: face index out of range (file has {len(verts)} vertices)")
-    colors = np.stack([v[c] for c in ("red", "green", "blue")], 1).astype(np.uint8) if "red" in v else None
     return SceneGroundTruth(verts, faces, vertex_colors=colors, source=str(path))
 
 

@@ -42,7 +42,7 @@ import numpy as np
 from tasks.camera import PinholeCamera, check_pose
 from tasks.io import _common as C
 from tasks.io.images import decode_color, decode_depth
-from tasks.io.meshfiles import ply_triangles, read_obj, read_ply
+from tasks.io.meshfiles import read_obj, read_ply_mesh
 from tasks.sequence import Frame, RGBDSequence, SceneGroundTruth
 
 MAPPING_NAME = "3RScan.v2 Semantic Classes - Mapping.csv"
@@ -129,13 +129,7 @@ def read_rscan_ground_truth(scan_dir: str | Path, label_map: Optional[RScanLabel
             return None
         verts, faces = read_obj(obj_p)
         return SceneGroundTruth(verts, faces, source=str(obj_p))
-    ply = read_ply(ply_p)
-    v = ply.get("vertex", {})
-    if not all(k in v for k in "xyz"):
-        raise ValueError(f"{ply_p}: vertices have no x, y, z properties")
-    verts = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
-    faces = ply_triangles(ply.get("face", {}).get("vertex_indices", np.zeros((0, 3))), ply_p)
-    colors = np.stack([v[c] for c in ("red", "green", "blue")], 1).astype(np.uint8) if "red" in v else None
+    verts, faces, colors, v = read_ply_mesh(ply_p)
     instances = np.asarray(v["objectId"], dtype=np.int32) if "objectId" in v else None
     labels = None
     if "NYU40" in v:

@@ -41,7 +41,7 @@ import numpy as np
 from tasks.camera import PinholeCamera
 from tasks.io import _common as C
 from tasks.io.images import decode_label_image, depth_to_metres, read_color, read_depth
-from tasks.io.meshfiles import ply_triangles, read_ply
+from tasks.io.meshfiles import read_ply, read_ply_mesh
 from tasks.io.scannet_sens import SensIndex, read_sens_frame, read_sens_index  # noqa: F401 (re-exported)
 from tasks.io.trajectory import read_scannet_pose
 from tasks.sequence import Frame, RGBDSequence, SceneGroundTruth
@@ -159,13 +159,7 @@ def read_scannet_ground_truth(
     mesh_p, lab_p = scene_dir / f"{name}_vh_clean_2.ply", scene_dir / f"{name}_vh_clean_2.labels.ply"
     if not mesh_p.is_file() and not lab_p.is_file():
         return None
-    ply = read_ply(mesh_p if mesh_p.is_file() else lab_p)
-    v = ply.get("vertex", {})
-    if not all(k in v for k in "xyz"):
-        raise ValueError(f"{mesh_p}: vertices have no x, y, z properties")
-    verts = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
-    faces = ply_triangles(ply.get("face", {}).get("vertex_indices", np.zeros((0, 3))), mesh_p)
-    colors = np.stack([v[c] for c in ("red", "green", "blue")], 1).astype(np.uint8) if "red" in v else None
+    verts, faces, colors, v = read_ply_mesh(mesh_p if mesh_p.is_file() else lab_p)
     labels = instances = None
     if lab_p.is_file():
         lv = read_ply(lab_p).get("vertex", {}) if lab_p != mesh_p else v
