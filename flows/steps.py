@@ -486,10 +486,10 @@ def compute_score(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
         gt_vertices=fr["gt_vertices"][:] if has_mesh else None,
         gt_faces=fr["gt_faces"][:] if has_mesh else None,
     )
-    cfg = OmegaConf.to_container(ctx.cfg.scoring, resolve=True)
-    w.attrs["metrics"] = scoring_task.score_scene(arrays, cfg)
-    if has_mesh:  # the vertices the semantic scores count (labels, net_score): those the frames saw
-        w.put("gt_vertex_observed", scoring_task.observed_points(arrays.gt_vertices, arrays, cfg))
+    scored = scoring_task.score_scene_and_vertices(arrays, OmegaConf.to_container(ctx.cfg.scoring, resolve=True))
+    w.attrs["metrics"] = scored.metrics
+    if scored.gt_vertex_observed is not None:  # the vertices the semantic scores count (labels, net_score)
+        w.put("gt_vertex_observed", scored.gt_vertex_observed)
 
 
 GEOMETRY_STEPS = (

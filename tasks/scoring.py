@@ -58,9 +58,22 @@ def _finite(poses: np.ndarray) -> np.ndarray:
     return np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1)
 
 
+@dataclass
+class SceneScore:
+    metrics: dict[str, Any]  # flat, JSON-able (metres, degrees, shares)
+    gt_vertex_observed: Optional[np.ndarray]  # (V,) bool: GT vertices the frames saw; None without a GT mesh
+
+
 def score_scene(s: SceneArrays, cfg: dict[str, Any]) -> dict[str, Any]:
     """Metrics of one scene as a flat dict of JSON-able values (metres, degrees, shares)."""
+    return score_scene_and_vertices(s, cfg).metrics
+
+
+def score_scene_and_vertices(s: SceneArrays, cfg: dict[str, Any]) -> SceneScore:
+    """The metrics and which ground-truth vertices the frames observed (the set the semantic scores
+    count), decided in the same pass over the depth frames as completeness's surface samples."""
     out: dict[str, Any] = {}
+    vertices_seen = None
     both = _finite(s.gt_poses) & _finite(s.est_poses)
     alignment = np.eye(4)
     if both.sum() >= 2:
@@ -96,17 +109,21 @@ def score_scene(s: SceneArrays, cfg: dict[str, Any]) -> dict[str, Any]:
             reference_trajectory=str(cfg["reference_trajectory"]),
             reference_pairs=int(r["num_associated"]),
         )
-    if s.gt_vertices is not None and s.gt_faces is not None and len(s.gt_faces):
+    if s.gt_vertices is not None and not (s.gt_faces is not None and len(s.gt_faces)):
+        return SceneScore(out, observed_points(s.gt_vertices, s, cfg))
+    if s.gt_vertices is not None:
         gt_known = _finite(s.gt_poses) & s.valid
         if not gt_known.any():
             out["recon_note"] = "no ground-truth poses: cannot tell which ground-truth surface was observed"
-            return out
+            return SceneScore(out, np.zeros(len(s.gt_vertices), bool))
         if both.sum() < 3:
             out["recon_note"] = "too few poses to align the reconstruction with the ground truth"
-            return out
+            return SceneScore(out, observed_points(s.gt_vertices, s, cfg))
         rec = transform(alignment, s.rec_vertices.astype(np.float64))
         points, _ = mesh_metrics.sample_surface(s.gt_vertices, s.gt_faces, float(cfg["gt_density_per_m2"]), int(cfg["seed"]))
-        observed = observed_points(points, s, cfg)
+        # one pass over the depth frames for the samples and the vertices (each point is decided alone)
+        seen = observed_points(np.vstack([points, np.asarray(s.gt_vertices, np.float64)]), s, cfg)
+        observed, vertices_seen = seen[: len(points)], seen[len(points):]
         r = mesh_metrics.reconstruction_metrics(
             rec, s.rec_faces, s.gt_vertices, s.gt_faces, points[observed], threshold_m=float(cfg["threshold_m"])
         )
@@ -119,7 +136,7 @@ def score_scene(s: SceneArrays, cfg: dict[str, Any]) -> dict[str, Any]:
             recon_threshold_m=float(cfg["threshold_m"]),
             gt_observed_share=float(observed.mean()) if len(observed) else 0.0,
         )
-    return out
+    return SceneScore(out, vertices_seen)
 
 
 def observed_points(points: np.ndarray, s: SceneArrays, cfg: dict[str, Any]) -> np.ndarray:
