@@ -56,7 +56,7 @@ from flows.config import ROOT, compose  # noqa: E402
 from flows.reconstruct import reconstruct  # noqa: E402
 from flows.store import ArtifactStore  # noqa: E402
 from flows.train import augment_params, build_samples, scene_config  # noqa: E402
-from tasks import semantic_metrics as sm  # noqa: E402
+from tasks.metrics import semantic as sm  # noqa: E402
 from tasks.nn.checkpoints import save_checkpoint  # noqa: E402
 from tasks.nn.network_config import network_config  # noqa: E402
 from tasks.nn.training import Augment, TrainParams, train  # noqa: E402

@@ -2,7 +2,7 @@
 
 On the ablation's held-out synthetic scenes (the same cached flow as ``benchmarks/ablation.py``:
 ``conf/train.yaml`` scenes, ``segmenter=simulated``), a pixel lookup over every keyframe's masks
-(label fusion's vote, ``tasks.label_fusion.fuse_labels``: nearest pixel, depth test, one vote per
+(label fusion's vote, ``tasks.segmentation.label_fusion.fuse_labels``: nearest pixel, depth test, one vote per
 view) is scored on the ground-truth vertices (ScanNet rules, unreconstructed vertices count as
 errors) three ways:
 
@@ -39,7 +39,8 @@ from flows.reconstruct import reconstruct  # noqa: E402
 from flows.steps import read_camera  # noqa: E402
 from flows.store import ArtifactStore  # noqa: E402
 from flows.train import scene_config  # noqa: E402
-from tasks import label_fusion, semantic_metrics as sm  # noqa: E402
+from tasks.segmentation import label_fusion  # noqa: E402
+from tasks.metrics import semantic as sm
 from tasks.nn.scene_inputs import voxelize_points  # noqa: E402
 
 WAYS = ("vertex", "voxel-centre", "voxel-points")

@@ -39,7 +39,7 @@ PARTS = [
     ("render: shading, labels", [("tasks/synthetic/render.py", "_albedo_shaded"), ("tasks/synthetic/render_kernels.py", "shade_pixels")]),
     ("render: depth noise model", [("tasks/synthetic/render.py", "_noisy_depth")]),
     ("render: total", [("tasks/synthetic/render.py", "render")]),
-    ("check_frame (validate, register)", [("tasks/frames.py", "check_frame")]),
+    ("check_frame (validate, register)", [("tasks/geometry/frames.py", "check_frame")]),
     ("store append (zstd, crc32c, digest)", [("flows/store.py", "append")]),
     ("ground truth arrays (put)", [("flows/store.py", "put")]),
 ]
@@ -89,7 +89,7 @@ def main() -> None:
     import open3d  # noqa: F401  (paid once per process by the first Open3D step; kept out of the table)
 
     t_imp = time.perf_counter() - t_imp
-    import tasks.frames as frames_task
+    import tasks.geometry.frames as frames_task
     import tasks.synthetic.render as render
 
     cfg = OmegaConf.create({"dataset": {"name": "synthetic", "seed": args.seed, "num_frames": args.frames, "width": args.width,

@@ -1,4 +1,4 @@
-"""Speed of the geometric depth segmentation R_d (tasks.geometric_segmentation) on real frames.
+"""Speed of the geometric depth segmentation R_d (tasks.segmentation.geometric_segmentation) on real frames.
 
 Input: the 640x480 depth frames of augmented ICL-NUIM living room 1 (clean, uint16 mm;
 fx = fy = 525, cx = 319.5, cy = 239.5). One thread (numba kernels are serial; OpenCV and Open3D
@@ -32,8 +32,8 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tasks.camera import PinholeCamera  # noqa: E402
-from tasks.geometric_segmentation import (GeometricSegParams, geometric_mask,  # noqa: E402
+from tasks.geometry.camera import PinholeCamera  # noqa: E402
+from tasks.segmentation.geometric_segmentation import (GeometricSegParams, geometric_mask,  # noqa: E402
                                           normals_from_depth, segment_depth)
 
 DATA = Path("/work/shared/data/augmented_icl_livingroom1/clean_211frames/depth")

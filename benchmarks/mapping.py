@@ -8,15 +8,15 @@ time, so it is not part of the timed run); every pass then streams them from Zar
 time, as the cached flow does: no pass holds the sequence in memory.
 
 Passes, on the same frames (``--passes``), each the code of ``flows.steps.compute_poses`` /
-``compute_tsdf`` for that ``runner.live_mapping`` value: ``tasks.icp_tracker.track_icp`` (default
-settings, one numba thread) reads the frames through its reader thread (``tasks.frames.prefetch``,
-``--prefetch`` frames ahead) and hands each tracked frame to ``tasks.live_fusion.LiveFusion``:
+``compute_tsdf`` for that ``runner.live_mapping`` value: ``tasks.tracking.icp_tracker.track_icp`` (default
+settings, one numba thread) reads the frames through its reader thread (``tasks.geometry.frames.prefetch``,
+``--prefetch`` frames ahead) and hands each tracked frame to ``tasks.mapping.live_fusion.LiveFusion``:
 
 1. ``process``: the fusion in a child process fed the decoded frames through ``--slots``
    shared-memory slots (no GIL in common; the child's start-up, importing Open3D, is timed);
 2. ``thread``: the fusion in a thread of this process (the numba kernels and Open3D's integration
    release the GIL; ``compute_unique_block_coordinates`` and the Python between them do not);
-3. ``after``: tracking, then ``tasks.tsdf_mesh.fuse_tsdf`` reading the frames again (``off``).
+3. ``after``: tracking, then ``tasks.mapping.tsdf_mesh.fuse_tsdf`` reading the frames again (``off``).
 
 End-to-end fps = frames / wall time from the first read to the mesh (marching cubes included).
 
@@ -53,8 +53,8 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.camera import PinholeCamera  # noqa: E402
-from tasks.tsdf_mesh import TSDFParams, TSDFVolume  # noqa: E402
+from tasks.geometry.camera import PinholeCamera  # noqa: E402
+from tasks.mapping.tsdf_mesh import TSDFParams, TSDFVolume  # noqa: E402
 
 
 # --------------------------------------------------------------------------- frames
@@ -136,9 +136,9 @@ def mapping_pass(g, cam, tsdf: TSDFParams, mode: str, slots: int, prefetch_size:
     """Track every frame with ``track_icp`` and fuse it: live (``mode`` process | thread, the
     ``LiveFusion`` of the pose step) or after tracking (``mode`` after, the tsdf step's
     ``fuse_tsdf``). Returns times, poses, the mesh size and peak memory."""
-    from tasks.icp_tracker import ICPTracker, track_icp
-    from tasks.live_fusion import LiveFusion
-    from tasks.tsdf_mesh import fuse_tsdf
+    from tasks.tracking.icp_tracker import ICPTracker, track_icp
+    from tasks.mapping.live_fusion import LiveFusion
+    from tasks.mapping.tsdf_mesh import fuse_tsdf
 
     n = g["depth"].shape[0]
     ICPTracker(cam).track(*read(g, 0))  # numba loads its cache here, not in the timed run
@@ -217,7 +217,7 @@ def main() -> None:
     ap.add_argument("--prefetch", type=int, default=4, help="frames the reader may decode ahead of the tracker")
     ap.add_argument("--no-compare", action="store_true", help="skip the TSDF-alone comparison with bare Open3D")
     args = ap.parse_args()
-    from tasks.trajectory_metrics import absolute_trajectory_error
+    from tasks.metrics.trajectory import absolute_trajectory_error
 
     g = frames_store(args.frames, args.seed)
     cam = camera_of(g)

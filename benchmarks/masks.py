@@ -4,17 +4,17 @@ Per scene (``tasks.synthetic``, seeds 100-104 by default, 60 frames at 320x240 a
 the 10 s / ~3 m walk that a 300-frame 30 fps sequence covers; ``--fps 30`` gives 2 s in which
 the 12 keyframes see nearly the same view), ground-truth poses, keyframes every 5th frame:
 
-* R_rgb: the ``simulated`` segmenter (``tasks.segmenter_sim``, its fixed default strength 0.5
+* R_rgb: the ``simulated`` segmenter (``tasks.segmentation.segmenter_sim``, its fixed default strength 0.5
   unless swept); R_d: ``segment_depth`` with ``normal_smoothing_px=3`` (the default 0 keeps only
   ~11 % of the pixels on the synthetic Kinect-like depth at 320x240: normals too noisy);
   R* = ``filter_segmentation``;
-* propagated masks (``tasks.semantic_map``): "paper" = ``PropagationParams.paper()`` (the
+* propagated masks (``tasks.segmentation.semantic_map``): "paper" = ``PropagationParams.paper()`` (the
   paper's rules as written, masks on R*), "online" = the defaults, each keyframe as the map stood
   after it, "final" = the defaults with ``final_pass=True`` (every keyframe relabelled by the
   final map);
-* 2D: ScanNet-rule mIoU pooled over all keyframes (``tasks.mask_metrics``), coverage, pixel
+* 2D: ScanNet-rule mIoU pooled over all keyframes (``tasks.metrics.masks``), coverage, pixel
   accuracy, cross-view consistency and label switches per instance;
-* 3D: a TSDF mesh of all frames (``tasks.tsdf_mesh``, 2 cm) labelled by ``tasks.label_fusion``
+* 3D: a TSDF mesh of all frames (``tasks.mapping.tsdf_mesh``, 2 cm) labelled by ``tasks.segmentation.label_fusion``
   (vote counting; Bayes votes beside it) from each set of masks, transferred to the ground-truth vertices (nearest within
   5 cm; none = unlabelled = error), ScanNet-rule 3D mIoU; 3D instance AP50 / AP25 where the masks
   carry map object ids; 3D scores only on the ground-truth vertices a keyframe saw (60 frames
@@ -42,18 +42,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from tasks import label_fusion as lf  # noqa: E402
-from tasks.geometric_segmentation import GeometricSegParams, segment_depth  # noqa: E402
-from tasks.mask_agreement import agreement_scores  # noqa: E402
-from tasks.mesh_metrics import observed_mask  # noqa: E402
-from tasks.mask_metrics import ConsistencyParams, ConsistencyTracker, MaskScorer, PredictedInstance, instance_ap  # noqa: E402
-from tasks.segmenter_sim import DEFAULT_STRENGTH, SimulatedParams  # noqa: E402
-from tasks.segmenter_sim import VERSION as SIM_VERSION  # noqa: E402
-from tasks.segmenters import SimulatedSegmenter, filter_segmentation, from_ground_truth  # noqa: E402
-from tasks.semantic_map import PropagationParams, propagate  # noqa: E402
-from tasks.semantic_metrics import confusion_matrix, miou, sum_confusions  # noqa: E402
+from tasks.segmentation import label_fusion as lf  # noqa: E402
+from tasks.segmentation.geometric_segmentation import GeometricSegParams, segment_depth  # noqa: E402
+from tasks.metrics.mask_agreement import agreement_scores  # noqa: E402
+from tasks.metrics.mesh import observed_mask  # noqa: E402
+from tasks.metrics.masks import ConsistencyParams, ConsistencyTracker, MaskScorer, PredictedInstance, instance_ap  # noqa: E402
+from tasks.segmentation.segmenter_sim import DEFAULT_STRENGTH, SimulatedParams  # noqa: E402
+from tasks.segmentation.segmenter_sim import VERSION as SIM_VERSION  # noqa: E402
+from tasks.segmentation.segmenters import SimulatedSegmenter, filter_segmentation, from_ground_truth  # noqa: E402
+from tasks.segmentation.semantic_map import PropagationParams, propagate  # noqa: E402
+from tasks.metrics.semantic import confusion_matrix, miou, sum_confusions  # noqa: E402
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence  # noqa: E402
-from tasks.tsdf_mesh import TSDFParams, fuse_tsdf  # noqa: E402
+from tasks.mapping.tsdf_mesh import TSDFParams, fuse_tsdf  # noqa: E402
 
 GEO = GeometricSegParams(normal_smoothing_px=3)
 METHODS = ("raw", "filtered", "paper", "online", "final")
@@ -99,9 +99,9 @@ def load_scene(seed, args, timer):
 
 
 def coco_label_space():
-    """The NYU40 ids a COCO-80 detector can give through tasks/data/coco_to_nyu40.csv (8 of the
+    """The NYU40 ids a COCO-80 detector can give through tasks/segmentation/data/coco_to_nyu40.csv (8 of the
     20 benchmark classes: no wall, floor, cabinet, window, curtain, ...)."""
-    from tasks.segmenter_model import read_class_map
+    from tasks.segmentation.segmenter_model import read_class_map
 
     ids = np.unique(read_class_map())
     return ids[ids > 0]
@@ -196,9 +196,9 @@ def profile_inconsistency(scenes, strength, methods=("online", "final"), prop: P
     keyframe, >= half of them labelled; label = majority); an observation disagrees when its label
     is not its instance's overall one. Returned per method: rows (class, q, factor, disagrees,
     overall label right, instance key) of the instances with >= 2 observations, q = the partial-view
-    score of the instance's oracle mask in that keyframe (``tasks.view_quality``)."""
-    from tasks.labels import SCANNET20_IDS
-    from tasks.view_quality import partial_view_scores
+    score of the instance's oracle mask in that keyframe (``tasks.segmentation.view_quality``)."""
+    from tasks.segmentation.labels import SCANNET20_IDS
+    from tasks.segmentation.view_quality import partial_view_scores
 
     P = ConsistencyParams()
     sim = SimulatedSegmenter(SimulatedParams(seed=0, strength=strength))
@@ -238,7 +238,7 @@ def profile_inconsistency(scenes, strength, methods=("online", "final"), prop: P
 
 
 def print_profile(rows):
-    from tasks.labels import NYU40_NAMES
+    from tasks.segmentation.labels import NYU40_NAMES
 
     for meth, r in rows.items():
         keys = sorted({x[5] for x in r})

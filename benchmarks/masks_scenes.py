@@ -6,7 +6,7 @@ the same code (``masks.evaluate``, the simulated segmenter at its default streng
 poses, 60 frames at 320x240, keyframes every 5th), then prints per scene and mean +- sd:
 
 * 2D mIoU of raw R_rgb, R*, the online and the final-pass masks, and the final pass's gain;
-* the ground-truth consistency and the ground-truth-free agreement (``tasks.mask_agreement``);
+* the ground-truth consistency and the ground-truth-free agreement (``tasks.metrics.mask_agreement``);
 * 3D label-fusion mIoU on the observed GT vertices;
 * the scenes below the targets (+10 points, 95 % consistency) with their weakest classes.
 
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 from masks import Timer, evaluate, load_scene  # noqa: E402
 
-from tasks.segmenter_sim import DEFAULT_STRENGTH  # noqa: E402
+from tasks.segmentation.segmenter_sim import DEFAULT_STRENGTH  # noqa: E402
 
 METHODS = ("raw", "filtered", "online", "final")
 COLUMNS = [("miou", m) for m in METHODS] + [("consistency", "raw"), ("consistency", "final"), ("agreement", "raw"),

@@ -11,7 +11,7 @@ keyframes (as validation in ``tasks.nn.training``), on the voxels with a target:
   what the views alone give without any learning;
 * per checkpoint: the network's voxel accuracy with the views, without any view (the 3D branch
   with zero extras), and the share of voxels where the two predictions agree, plus mIoU with
-  views (``tasks.semantic_metrics`` rules).
+  views (``tasks.metrics.semantic`` rules).
 
     .venv/bin/python benchmarks/network_views.py checkpoints/synthetic_small.pt other.pt \
         --seeds 2000 2001 2002 2003 2004 [--untrained small-fine]
@@ -37,7 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from flows.config import ROOT, compose  # noqa: E402
 from flows.train import build_samples  # noqa: E402
-from tasks import semantic_metrics as sm  # noqa: E402
+from tasks.metrics import semantic as sm  # noqa: E402
 from tasks.nn.checkpoints import load_model  # noqa: E402
 from tasks.nn.network_config import network_config  # noqa: E402
 from tasks.nn.scene_inputs import nyu40_to_train_ids  # noqa: E402

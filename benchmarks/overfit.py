@@ -5,7 +5,7 @@ flow, ``conf/train.yaml``):
 
 1. label check: the voxel targets (nearest ground-truth vertex within ``train.target_distance_m``,
    majority per voxel) against the labels that the keyframes' rendered ground-truth 2D label maps
-   fuse onto the same mesh vertices (``tasks.label_fusion.fuse_labels``), share of voxels agreeing;
+   fuse onto the same mesh vertices (``tasks.segmentation.label_fusion.fuse_labels``), share of voxels agreeing;
 2. reach check: the network's logits come back on exactly the input voxels (same rows, same
    coordinates), so every voxel can be fitted;
 3. lr range test (``--lr-range``): one SGD step per learning rate, lr growing geometrically, loss
@@ -40,8 +40,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from tasks import semantic_metrics as sm  # noqa: E402
-from tasks.labels import SCANNET20_IDS  # noqa: E402
+from tasks.metrics import semantic as sm  # noqa: E402
+from tasks.segmentation.labels import SCANNET20_IDS  # noqa: E402
 from tasks.nn.network_config import network_config  # noqa: E402
 from tasks.nn.scene_inputs import nyu40_to_train_ids, voxel_targets  # noqa: E402
 from tasks.nn.sp_block import SemanticReconNet  # noqa: E402
@@ -86,7 +86,7 @@ def build(seeds, network):
 def label_agreement(sample) -> tuple[float, int]:
     """Share of voxels whose target equals the majority of its vertices' labels fused from the
     keyframes' ground-truth label maps (voxels both labelled), and that voxel count."""
-    from tasks.label_fusion import fuse_labels
+    from tasks.segmentation.label_fusion import fuse_labels
 
     pts = sample.points[0]
     k = sample.keyframes

@@ -4,7 +4,7 @@ Runs the flow (``flows.reconstruct``, no Prefect) on a real folder, with the ``m
 keyframes every ``--every``-th frame and a 2 cm TSDF, then prints:
 
 * the ground-truth-free agreement of raw R_rgb, R* and the consistent masks across views
-  (``tasks.mask_agreement``), their coverage and label switches per 3D object;
+  (``tasks.metrics.mask_agreement``), their coverage and label switches per 3D object;
 * the instances label fusion found, per class;
 * each step's time per keyframe at the frames' size: ``segment`` (onnxruntime, the thread setting
   stated), ``R_d`` (geometric segmentation), R* filtering, propagation through the sparse semantic
@@ -72,9 +72,9 @@ def time_mask_steps(cfg, res) -> dict[str, float]:
     from flows.semantic_steps import read_segmentation
     from flows.steps import read_camera
     from flows.store import ArtifactStore
-    from tasks import geometric_segmentation as geoseg
-    from tasks import segmenters, semantic_map
-    from tasks.semantic_objects import PropagationParams
+    from tasks.segmentation import geometric_segmentation as geoseg
+    from tasks.segmentation import segmenters, semantic_map
+    from tasks.segmentation.semantic_objects import PropagationParams
 
     store = ArtifactStore(cfg.paths.store)
     fr, po, sg = (store.open(res.outcomes[k].ref) for k in ("frames", "poses", "segment"))
@@ -107,7 +107,7 @@ def render(cfg, res, out: Path) -> list[str]:
     """mesh.png, semantic_labelfusion.png, semantic_network.png: the report's point renderer."""
     from flows.report import render_points, write_png
     from flows.store import ArtifactStore
-    from tasks.labels import colorize
+    from tasks.segmentation.labels import colorize
 
     store = ArtifactStore(cfg.paths.store)
     ts = store.open(res.outcomes["tsdf"].ref)
@@ -124,7 +124,7 @@ def render(cfg, res, out: Path) -> list[str]:
 
 def instances_per_class(cfg, res) -> Counter:
     from flows.store import ArtifactStore
-    from tasks.labels import NYU40_NAMES
+    from tasks.segmentation.labels import NYU40_NAMES
 
     records = ArtifactStore(cfg.paths.store).open(res.outcomes["labels"].ref).attrs["instances"]
     return Counter(NYU40_NAMES[int(r["label"])] for r in records)

@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tasks.labels import NYU40_NAMES, NYU40_PALETTE, SCANNET20_IDS, colorize  # noqa: E402
+from tasks.segmentation.labels import NYU40_NAMES, NYU40_PALETTE, SCANNET20_IDS, colorize  # noqa: E402
 from tasks.synthetic import SyntheticConfig, camera_path, generate_scene, open_synthetic_sequence  # noqa: E402
 
 

@@ -1,16 +1,16 @@
-"""Speed and accuracy of semrecon's ICP tracker (tasks.icp_tracker) against Open3D's RGB-D odometry.
+"""Speed and accuracy of semrecon's ICP tracker (tasks.tracking.icp_tracker) against Open3D's RGB-D odometry.
 
 All trackers run in this one process on the same decoded frames (decoding is not timed):
 
 * semrecon ICP (``track_icp``, default ``ICPParams``) and its variants: loop closure on, structure
-  (the Manhattan rotation prior of ``tasks.icp_structure``) on, relocalisation off, photometric term,
+  (the Manhattan rotation prior of ``tasks.tracking.icp_structure``) on, relocalisation off, photometric term,
   2 threads, source stride,
 * Open3D legacy hybrid RGB-D odometry (``o3d.pipelines.odometry.compute_rgbd_odometry``),
   frame to frame, ``depth_diff_max`` 0.03 (DESIGN.md: better than 0.07), at full resolution and at
   320x240, and its colour-only Jacobian,
 * Open3D tensor multi-scale hybrid odometry (``o3d.t.pipelines.odometry.rgbd_odometry_multi_scale``),
   frame to frame, iterations (20, 10, 5), other settings default (depth_max 4 m as the legacy one),
-* semrecon's previous default tracker (``tasks.tracking.track_rgbd_odometry``: Open3D tensor odometry
+* semrecon's previous default tracker (``tasks.tracking.poses.track_rgbd_odometry``: Open3D tensor odometry
   frame to keyframe at 320x240),
 * Open3D's tensor frame-to-model SLAM (``o3d.t.pipelines.slam.Model``: point-to-plane tracking against
   the raycast TSDF model at 2 cm voxels, depth_diff 0.07, Open3D's example settings
@@ -28,7 +28,7 @@ Data:
     system: a PEER, not ground truth) and, for frames 0-4, against the ground truth of
     ``noisy_5frames/trajectory.log``.
 
-Scores (``tasks.trajectory_metrics``): ATE RMSE after rigid alignment, RPE per frame (translation
+Scores (``tasks.metrics.trajectory``): ATE RMSE after rigid alignment, RPE per frame (translation
 RMSE in mm, rotation RMSE in degrees). Timing: mean wall time per frame in the tracking call,
 first frame excluded; semrecon's ICP after one warm-up run (numba loads from its cache); beside it
 the process CPU time per frame. Open3D's OpenMP threads spin-wait: with other jobs on the 2 cores
@@ -63,9 +63,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.camera import PinholeCamera  # noqa: E402
-from tasks.icp_tracker import ICPParams, ICPTracker, track_icp  # noqa: E402
-from tasks.trajectory_metrics import absolute_trajectory_error, relative_pose_error  # noqa: E402
+from tasks.geometry.camera import PinholeCamera  # noqa: E402
+from tasks.tracking.icp_tracker import ICPParams, ICPTracker, track_icp  # noqa: E402
+from tasks.metrics.trajectory import absolute_trajectory_error, relative_pose_error  # noqa: E402
 
 LIVINGROOM = ROOT.parent / "shared" / "data" / "augmented_icl_livingroom1"
 
@@ -295,7 +295,7 @@ def _slam_o3d(data: Data, voxel_size: float = 0.02, depth_max: float = 4.0, dept
 
 
 def run_default_tracker(data: Data):
-    from tasks.tracking import OdometryParams, track_rgbd_odometry
+    from tasks.tracking.poses import OdometryParams, track_rgbd_odometry
 
     frames = ((True, c, d) for c, d in zip(data.colors, data.depths))
     res = track_rgbd_odometry(frames, len(data.depths), data.camera, OdometryParams())
@@ -326,9 +326,9 @@ def score(name: str, data: Data, out) -> Row:
 
 def profile_icp(data: Data, params: ICPParams) -> list[str]:
     """Where the time of one ICP run goes (ms per frame), by phase and by kernel: the kernels of
-    tasks.icp_kernels and tasks.icp_frames are wrapped in timers for the run."""
-    import tasks.icp_frames as F
-    import tasks.icp_kernels as K
+    tasks.tracking.icp_kernels and tasks.tracking.icp_frames are wrapped in timers for the run."""
+    import tasks.tracking.icp_frames as F
+    import tasks.tracking.icp_kernels as K
 
     warm = ICPTracker(data.camera, params)  # numba loads its cache on the first calls
     for c, d in zip(data.colors[:3], data.depths[:3]):

@@ -387,7 +387,7 @@ def task_runner(batch_cfg: DictConfig):
     # Workers stay daemonic processes (no child processes of their own): a scene runs in the worker.
     # They import the step stack when they start (start-up, paid once), not in their first scene.
     kwargs = {"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": ":0",
-              "preload": ["flows.reconstruct", "tasks.icp_tracker", "prefect.flow_engine", "prefect.task_engine"]}
+              "preload": ["flows.reconstruct", "tasks.tracking.icp_tracker", "prefect.flow_engine", "prefect.task_engine"]}
     return DaskTaskRunner(cluster_class="distributed.LocalCluster", cluster_kwargs=kwargs)
 
 

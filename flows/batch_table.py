@@ -63,7 +63,7 @@ def aggregate_rows(rows: list[dict]) -> dict[str, dict]:
 def split_scores(output_dirs: list[str]) -> dict[str, float]:
     """Split-level scores of every step that stores ``gt_confusion``: its metrics ending in ``miou``
     / ``macc`` (not the ``_reconstructed`` variants) recomputed from the sum of the scenes' matrices."""
-    from tasks import semantic_metrics
+    from tasks.metrics import semantic as semantic_metrics
 
     sums: dict[str, np.ndarray] = {}
     names: dict[str, list[str]] = {}

@@ -6,7 +6,7 @@ import os
 
 from omegaconf import DictConfig, OmegaConf
 
-from tasks.sequence import RGBDSequence
+from tasks.geometry.sequence import RGBDSequence
 
 # Keys of a dataset config that are not options of the reader / generator.
 _NOT_OPTIONS = {"name", "root", "scene", "split", "on_bad_frame"}

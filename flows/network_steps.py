@@ -42,7 +42,8 @@ from omegaconf import DictConfig, OmegaConf
 from flows.semantic_steps import read_segmentation, score_vertex_labels
 from flows.steps import SceneContext, Step, read_camera
 from flows.store import ArtifactWriter
-from tasks import label_fusion, semantic_metrics
+from tasks.segmentation import label_fusion
+from tasks.metrics import semantic as semantic_metrics
 from tasks.nn import checkpoints
 from tasks.nn.network_config import PAPER_LEVELS, NetworkConfig, encoder_level
 from tasks.nn.scene_inputs import make_views, select_views, train_ids_to_nyu40, voxelize_points

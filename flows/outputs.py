@@ -152,7 +152,7 @@ def write_run_outputs(
 def _write_per_class_table(store, refs: Mapping[str, ArtifactRef], output_dir: str) -> None:
     """per_class.csv (the paper's Table II layout): a row per method whose step stored a confusion
     matrix on the ground-truth vertices (none without ground truth: no file)."""
-    from tasks.tables import write_table2_csv
+    from tasks.metrics.tables import write_table2_csv
 
     rows = {}
     for method, step in (("label fusion", "labels"), ("network", "net_score")):
@@ -180,7 +180,7 @@ def _network_labels(decode) -> dict[str, Any]:
 
 def _write_vertex_labels(labels: np.ndarray, ts, output_dir: str, suffix: str) -> None:
     """semantic_mesh{suffix}.ply (NYU40 palette) and labels{suffix}.txt (ScanNet benchmark format)."""
-    from tasks import label_fusion
+    from tasks.segmentation import label_fusion
 
     _atomic_write(os.path.join(output_dir, f"semantic_mesh{suffix}.ply"),
                   lambda tmp: label_fusion.write_semantic_mesh_ply(tmp, ts["vertices"][:], ts["faces"][:], labels))  # fmt: skip
@@ -189,7 +189,7 @@ def _write_vertex_labels(labels: np.ndarray, ts, output_dir: str, suffix: str) -
 
 def _write_semantic_outputs(lb, ts, output_dir: str, suffix: str = "") -> None:
     """Label fusion's semantic_mesh{suffix}.ply, labels{suffix}.txt and instances.json."""
-    from tasks import label_fusion
+    from tasks.segmentation import label_fusion
 
     _write_vertex_labels(lb["vertex_labels"][:], ts, output_dir, suffix)
     _atomic_write(os.path.join(output_dir, "instances.json"),

@@ -21,7 +21,7 @@ from flows import datasets, outputs
 from flows.semantic_steps import SEMANTIC_STEPS
 from flows.steps import GEOMETRY_STEPS, SceneContext, StepOutcome, run_step
 from flows.store import ArtifactRef, ArtifactStore
-from tasks import segmenters
+from tasks.segmentation import segmenters
 
 log = logging.getLogger("semrecon")
 

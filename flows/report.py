@@ -18,7 +18,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from tasks.labels import colorize
+from tasks.segmentation.labels import colorize
 
 HEADLINE = ("ate_rmse_m", "recon_accuracy_m", "recon_completeness_m", "recon_fscore", "mask_miou_raw", "mask_miou_consistent",
             "mask_consistency", "mask_agreement_raw", "mask_agreement_filtered", "mask_agreement_consistent",

@@ -21,7 +21,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from tasks.labels import NYU40_NAMES, NYU40_PALETTE, colorize
+from tasks.segmentation.labels import NYU40_NAMES, NYU40_PALETTE, colorize
 
 PLOTLY_JS = "plotly.min.js"
 _CONFIG = {"displaylogo": False, "responsive": True, "modeBarButtonsToRemove": ["toImage"]}
@@ -150,7 +150,7 @@ def aligned_trajectory(est_poses: np.ndarray, gt_poses: np.ndarray | None) -> di
     own alignment (``trajectory_metrics.absolute_trajectory_error(align=True)`` on the frames with
     both poses, as ``ate_rmse_m``), the ground truth, and the error per frame (metres). Without
     ground truth (or under 3 pairs): the estimate as it is, no error."""
-    from tasks import trajectory_metrics
+    from tasks.metrics import trajectory as trajectory_metrics
 
     finite = lambda P: np.isfinite(P.reshape(len(P), -1)).all(1)  # noqa: E731
     est_ok = finite(est_poses)
@@ -217,7 +217,7 @@ def trajectory_figures(traj: Mapping[str, Any]) -> list[dict]:
 def per_class_figure(confusions: Mapping[str, np.ndarray]) -> dict | None:
     """Grouped bars of the per-class IoU (percent) of each method (network, label fusion), over the
     ScanNet classes with a defined IoU for some method; None when there is none."""
-    from tasks.semantic_metrics import per_class_table
+    from tasks.metrics.semantic import per_class_table
 
     if not confusions:
         return None

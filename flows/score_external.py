@@ -2,7 +2,7 @@
 another system wrote.
 
 Labels (``labels=<file>``, ScanNet benchmark format: one NYU40 id per vertex of ``mesh=``) are
-scored as the labels step scores label fusion (``tasks.label_fusion.score_on_ground_truth``):
+scored as the labels step scores label fusion (``tasks.segmentation.label_fusion.score_on_ground_truth``):
 the mesh is brought into the ground truth's frame through ``trajectory=`` when given (else it is
 taken as already there), every ground-truth vertex takes the label of the nearest mesh vertex
 within ``fusion.transfer_distance_m`` (else unlabelled, an error), ScanNet rules; the run's
@@ -27,9 +27,9 @@ from omegaconf import DictConfig, OmegaConf
 from flows import datasets
 from flows.steps import GEOMETRY_STEPS, SceneContext, read_camera, run_step
 from flows.store import ArtifactStore
-from tasks import scoring as scoring_task
+from tasks.metrics import scoring as scoring_task
 from tasks.io.trajectory import read_trajectory
-from tasks.tracking import poses_from_trajectory
+from tasks.tracking.poses import poses_from_trajectory
 
 
 def _read_mesh(path: str, option: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
@@ -57,7 +57,7 @@ def _ground_truth_mesh(cfg: DictConfig, fr) -> tuple[np.ndarray | None, np.ndarr
 
 
 def _read_labels(path: str, num_vertices: int, mesh: str) -> np.ndarray:
-    from tasks.label_fusion import read_labels_txt
+    from tasks.segmentation.label_fusion import read_labels_txt
 
     if not os.path.exists(path):
         raise FileNotFoundError(f"labels={path}: no such file")
@@ -74,8 +74,8 @@ def score_labels(labels: np.ndarray, mesh_vertices: np.ndarray, est_poses: np.nd
                  output_dir: str, observed: np.ndarray | None = None) -> dict:
     """``labels_*`` metrics of per-vertex labels on the dataset's GT vertices (the headline on
     those ``observed``, as in a run); writes per_class.csv."""
-    from tasks.label_fusion import score_on_ground_truth
-    from tasks.tables import write_table2_csv
+    from tasks.segmentation.label_fusion import score_on_ground_truth
+    from tasks.metrics.tables import write_table2_csv
 
     if "gt_vertex_labels" not in fr:
         raise ValueError("labels=: the dataset has no labelled ground-truth mesh to score them on")

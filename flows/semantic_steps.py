@@ -18,10 +18,11 @@ from omegaconf import OmegaConf
 
 from flows.steps import SceneContext, Step, read_camera
 from flows.store import ArtifactWriter
-from tasks import geometric_segmentation as geoseg
-from tasks import label_fusion, mask_agreement, mask_metrics, segmenter_sim, segmenters, semantic_map, semantic_objects
-from tasks.semantic_objects import PropagationParams
-from tasks.sequence import Frame
+from tasks.segmentation import geometric_segmentation as geoseg
+from tasks.segmentation import label_fusion, segmenter_sim, segmenters, semantic_map, semantic_objects
+from tasks.metrics import mask_agreement, masks as mask_metrics
+from tasks.segmentation.semantic_objects import PropagationParams
+from tasks.geometry.sequence import Frame
 
 
 def _keyframe(fr: zarr.Group, i: int) -> Frame:
@@ -119,7 +120,7 @@ def compute_mask_score(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: A
 
 
 def compute_mask_agreement(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
-    """The masks' consistency without ground truth (``tasks.mask_agreement``): raw R_rgb, R* and
+    """The masks' consistency without ground truth (``tasks.metrics.mask_agreement``): raw R_rgb, R* and
     the consistent masks read at the TSDF mesh's vertices in every keyframe, with label fusion's
     visibility test; label switches per 3D object use label fusion's instances."""
     fr, po, ts, sg, ms, lb = (inputs[k] for k in ("frames", "poses", "tsdf", "segment", "masks", "labels"))

@@ -24,12 +24,12 @@ from tqdm.auto import tqdm
 from flows.store import ArtifactRef, ArtifactStore, ArtifactWriter, cache_key
 from flows import datasets
 from flows import store_integrity
-from tasks import frames as frames_task
-from tasks import keyframes as keyframes_task
-from tasks import scoring as scoring_task
-from tasks import tracking as tracking_task
-from tasks import tsdf_mesh as tsdf_task
-from tasks.camera import PinholeCamera
+from tasks.geometry import frames as frames_task
+from tasks.tracking import keyframes as keyframes_task
+from tasks.metrics import scoring as scoring_task
+from tasks.tracking import poses as tracking_task
+from tasks.mapping import tsdf_mesh as tsdf_task
+from tasks.geometry.camera import PinholeCamera
 
 log = logging.getLogger("semrecon")
 
@@ -306,7 +306,7 @@ def _odometry():
 
 
 def _icp():
-    from tasks import icp_tracker  # numba kernels: imported only when used
+    from tasks.tracking import icp_tracker  # numba kernels: imported only when used
 
     return icp_tracker.ICPParams, icp_tracker.track_icp, "icp"
 
@@ -341,7 +341,7 @@ def compute_poses(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifa
         frames_iter = ((bool(valid[i]), fr["color"][i], fr["depth"][i]) for i in range(n))
         params = params_cls(**values)
         if tcfg.method == "icp":  # numba: compiled (or loaded from its cache) before the timed loop
-            from tasks.icp_warmup import warm_up
+            from tasks.tracking.icp_warmup import warm_up
 
             w.timings["compile_seconds"] = round(warm_up(read_camera(fr), params), 3)
             t0 = time.perf_counter()
@@ -383,7 +383,7 @@ def live_mapping_mode(ctx: SceneContext, num_frames: int, params: Any) -> str | 
     process may start one, else a thread. A child first imports Open3D (2.7 s), a thread
     shares the GIL: on the 150-frame demo a thread ran tracking + fusion at 31.8 fps, a child at
     23.4 fps, one after the other 19.7 fps (DESIGN.md "Live mapping")."""
-    from tasks import live_fusion
+    from tasks.mapping import live_fusion
 
     mode = str(OmegaConf.select(ctx.cfg, "runner.live_mapping", default="off") or "off")
     if mode not in ("auto", "off", *live_fusion.MODES):
@@ -407,7 +407,7 @@ def live_fusion(ctx: SceneContext, fr: zarr.Group, num_frames: int, mode: str | 
     """The fusion beside the tracker (a context manager; None inside when ``mode`` is None)."""
     if mode is None:
         return contextlib.nullcontext()
-    from tasks import live_fusion as lf
+    from tasks.mapping import live_fusion as lf
 
     params = tsdf_task.TSDFParams(**OmegaConf.to_container(ctx.cfg.tsdf))
     slots = int(OmegaConf.select(ctx.cfg, "runner.live_mapping_slots", default=8))
@@ -433,7 +433,7 @@ def _finish_live(ctx: SceneContext, live, w: ArtifactWriter, t0: float) -> None:
 def _poses_version(cfg: DictConfig) -> str:
     version = f"{tracking_task.VERSION}.{keyframes_task.VERSION}"
     if cfg.tracker.method == "icp":
-        from tasks import icp_tracker, loop_closure, relocalisation
+        from tasks.tracking import icp_tracker, loop_closure, relocalisation
 
         version += f".icp{icp_tracker.VERSION}.lc{loop_closure.VERSION}.rl{relocalisation.VERSION}"
     return version

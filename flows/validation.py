@@ -77,44 +77,44 @@ def _dataset(g: dict) -> Optional[Schema]:
 
 def _tracker(g: dict) -> Optional[Schema]:
     if g.get("method") == "icp":
-        from tasks.icp_tracker import ICPParams
+        from tasks.tracking.icp_tracker import ICPParams
 
         return {"method": None, "icp": dataclass_schema(ICPParams)}
     if g.get("method") == "rgbd_odometry":
-        from tasks.tracking import OdometryParams
+        from tasks.tracking.poses import OdometryParams
 
         return {"method": None, "odometry": dataclass_schema(OdometryParams)}
     return None  # groundtruth / file: the pose step reads their YAML's keys itself
 
 
 def _tsdf(g: dict) -> Schema:
-    from tasks.tsdf_mesh import TSDFParams
+    from tasks.mapping.tsdf_mesh import TSDFParams
 
     return dataclass_schema(TSDFParams)
 
 
 def _masks(g: dict) -> Schema:
-    from tasks.geometric_segmentation import GeometricSegParams
-    from tasks.segmenters import FilterParams
-    from tasks.semantic_objects import PropagationParams
+    from tasks.segmentation.geometric_segmentation import GeometricSegParams
+    from tasks.segmentation.segmenters import FilterParams
+    from tasks.segmentation.semantic_objects import PropagationParams
 
     return {**dataclass_schema(PropagationParams), "final_pass": None,
             "geometric": dataclass_schema(GeometricSegParams), "filter": dataclass_schema(FilterParams)}
 
 
 def _fusion(g: dict) -> Schema:
-    from tasks.label_fusion import FusionParams
+    from tasks.segmentation.label_fusion import FusionParams
 
     return {**dataclass_schema(FusionParams), "transfer_distance_m": None}
 
 
 def _segmenter(g: dict) -> Optional[Schema]:
     if g.get("backend") == "simulated":
-        from tasks.segmenter_sim import SimulatedParams
+        from tasks.segmentation.segmenter_sim import SimulatedParams
 
         return {"backend": None, **dataclass_schema(SimulatedParams)}
     if g.get("backend") == "model":
-        from tasks.segmenter_model import ModelParams
+        from tasks.segmentation.segmenter_model import ModelParams
 
         return {"backend": None, **dataclass_schema(ModelParams)}
     if g.get("backend") in ("oracle", "none"):
@@ -131,11 +131,11 @@ GROUP_SCHEMAS: dict[str, Callable[[dict], Optional[Schema]]] = {
 
 def _build_tracker(g: dict) -> None:
     if g.get("method") == "icp":
-        from tasks.icp_tracker import ICPParams as params
+        from tasks.tracking.icp_tracker import ICPParams as params
 
         sub = "icp"
     elif g.get("method") == "rgbd_odometry":
-        from tasks.tracking import OdometryParams as params
+        from tasks.tracking.poses import OdometryParams as params
 
         sub = "odometry"
     else:
@@ -144,9 +144,9 @@ def _build_tracker(g: dict) -> None:
 
 
 def _build_masks(g: dict) -> None:
-    from tasks.geometric_segmentation import GeometricSegParams
-    from tasks.segmenters import FilterParams
-    from tasks.semantic_objects import PropagationParams
+    from tasks.segmentation.geometric_segmentation import GeometricSegParams
+    from tasks.segmentation.segmenters import FilterParams
+    from tasks.segmentation.semantic_objects import PropagationParams
 
     m = dict(g)
     GeometricSegParams(**m.pop("geometric", {}))
@@ -181,16 +181,16 @@ def _build_simple(module: str, cls: str, drop: tuple = ()) -> Callable[[dict], N
 
 def _build_segmenter(g: dict) -> None:
     if g.get("backend") == "simulated":
-        _build_simple("tasks.segmenter_sim", "SimulatedParams", ("backend",))(g)
+        _build_simple("tasks.segmentation.segmenter_sim", "SimulatedParams", ("backend",))(g)
     elif g.get("backend") == "model":
-        _build_simple("tasks.segmenter_model", "ModelParams", ("backend",))(g)
+        _build_simple("tasks.segmentation.segmenter_model", "ModelParams", ("backend",))(g)
 
 
 # group -> builds its dataclasses as the steps do, so their __post_init__ checks run up front.
 BUILDERS: dict[str, Callable[[dict], None]] = {
     "dataset": _build_dataset, "tracker": _build_tracker, "masks": _build_masks,
-    "tsdf": _build_simple("tasks.tsdf_mesh", "TSDFParams"),
-    "fusion": _build_simple("tasks.label_fusion", "FusionParams", ("transfer_distance_m",)),
+    "tsdf": _build_simple("tasks.mapping.tsdf_mesh", "TSDFParams"),
+    "fusion": _build_simple("tasks.segmentation.label_fusion", "FusionParams", ("transfer_distance_m",)),
     "segmenter": _build_segmenter,
 }
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from tasks.camera import PinholeCamera
+from tasks.geometry.camera import PinholeCamera
 
 
 def look_at(eye, target):

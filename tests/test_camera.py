@@ -1,9 +1,9 @@
-"""The one camera model and pose convention (tasks/camera.py)."""
+"""The one camera model and pose convention (tasks/geometry/camera.py)."""
 
 import numpy as np
 import pytest
 
-from tasks.camera import (
+from tasks.geometry.camera import (
     PinholeCamera, backproject, check_pose, is_rigid, matrix_to_quaternion, project, quaternion_to_matrix, transform,
 )  # fmt: skip
 
@@ -65,7 +65,7 @@ def test_transform_applies_rotation_then_translation():
 
 
 def test_a_rotation_rounded_as_real_pose_files_are_is_read_as_the_nearest_rotation():
-    from tasks.camera import POSE_ORTHONORMAL_TOL, nearest_rigid
+    from tasks.geometry.camera import POSE_ORTHONORMAL_TOL, nearest_rigid
 
     a = np.deg2rad(35.0)
     R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])

@@ -1,11 +1,11 @@
-"""The frames (ingest) step: validation and registration onto the depth camera (tasks/frames.py)."""
+"""The frames (ingest) step: validation and registration onto the depth camera (tasks/geometry/frames.py)."""
 
 import numpy as np
 import pytest
 
-from tasks.camera import PinholeCamera
-from tasks.frames import check_frame
-from tasks.sequence import Frame, RGBDSequence
+from tasks.geometry.camera import PinholeCamera
+from tasks.geometry.frames import check_frame
+from tasks.geometry.sequence import Frame, RGBDSequence
 
 DEPTH_CAM = PinholeCamera(8, 6, 6.0, 6.0, 3.5, 2.5)
 

@@ -1,10 +1,10 @@
-"""Geometric depth segmentation R_d and R* = R_rgb . R_d (tasks/geometric_segmentation.py)."""
+"""Geometric depth segmentation R_d and R* = R_rgb . R_d (tasks/segmentation/geometric_segmentation.py)."""
 
 import numpy as np
 import pytest
 
-from tasks.camera import PinholeCamera
-from tasks.geometric_segmentation import (GeometricSegParams, filter_instances, geometric_mask,
+from tasks.geometry.camera import PinholeCamera
+from tasks.segmentation.geometric_segmentation import (GeometricSegParams, filter_instances, geometric_mask,
                                           normals_from_depth, segment_depth)
 from tests.scenes import look_at, render_depth
 

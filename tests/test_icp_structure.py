@@ -1,10 +1,10 @@
-"""Plane structure for the ICP tracker (tasks.icp_structure): dominant planes from depth and the
+"""Plane structure for the ICP tracker (tasks.tracking.icp_structure): dominant planes from depth and the
 plane-to-plane residuals (same plane, parallel, perpendicular) in ICP's normal equations."""
 
 import numpy as np
 
-from tasks.icp_structure import Plane, extract_planes, plane_normal_equations
-from tasks.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
+from tasks.tracking.icp_structure import Plane, extract_planes, plane_normal_equations
+from tasks.tracking.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
 from tests.scenes import box_room_scene, look_at
 from tests.test_icp_tracker import CAM, relative_errors, render_rgbd, trajectory
 

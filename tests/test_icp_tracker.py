@@ -1,4 +1,4 @@
-"""The ICP tracker (tasks.icp_tracker) on exact renders of the box room of tests/scenes.py.
+"""The ICP tracker (tasks.tracking.icp_tracker) on exact renders of the box room of tests/scenes.py.
 
 Images are 320x240 (the default pyramid on them: 160x120 and 80x60 for every frame, 40x30 until the
 velocity is measured (skip_coarsest_level), 320x240
@@ -13,9 +13,9 @@ import re
 import numpy as np
 import pytest
 
-from tasks import icp_kernels as K
-from tasks.camera import PinholeCamera
-from tasks.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
+from tasks.tracking import icp_kernels as K
+from tasks.geometry.camera import PinholeCamera
+from tasks.tracking.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
 from tests.scenes import box_room_scene, look_at, render_depth
 
 CAM = PinholeCamera(640, 480, 525.0, 525.0, 319.5, 239.5).scaled(320, 240)
@@ -232,7 +232,7 @@ def test_params_are_checked():
 
 
 def test_manhattan_frame_of_the_box_room(scene, sequence):
-    from tasks.icp_structure import axis_clusters, manhattan_frame
+    from tasks.tracking.icp_structure import axis_clusters, manhattan_frame
 
     gt, frames = sequence
     tr = ICPTracker(CAM)
@@ -280,7 +280,7 @@ def test_refine_keyframes_no_worse_than_coarse(scene):
     # refine_keyframes: ordinary frames are registered down to 160x120 only (the coarse mode's
     # cost), frames that become keyframes are refined at 320x240, so the keyframe chain (where drift
     # accumulates) has the finest level's accuracy. Frequent keyframes and noisy depth make drift.
-    from tasks.trajectory_metrics import absolute_trajectory_error
+    from tasks.metrics.trajectory import absolute_trajectory_error
 
     gt = trajectory(40)
     rng = np.random.default_rng(0)

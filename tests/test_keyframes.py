@@ -1,9 +1,9 @@
-"""Keyframe selection (tasks/keyframes.py)."""
+"""Keyframe selection (tasks/tracking/keyframes.py)."""
 
 import numpy as np
 import pytest
 
-from tasks.keyframes import select_keyframes
+from tasks.tracking.keyframes import select_keyframes
 
 
 def _walk(n, step_m):

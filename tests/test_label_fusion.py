@@ -1,13 +1,13 @@
-"""Label fusion onto mesh vertices, its writers and the transfer to ground truth (tasks/label_fusion.py)."""
+"""Label fusion onto mesh vertices, its writers and the transfer to ground truth (tasks/segmentation/label_fusion.py)."""
 
 import numpy as np
 import pytest
 
-from tasks import label_fusion as lf
-from tasks.camera import PinholeCamera
-from tasks.labels import NYU40_ID as L
-from tasks.labels import NYU40_PALETTE
-from tasks.semantic_metrics import confusion_matrix, iou_per_class, miou
+from tasks.segmentation import label_fusion as lf
+from tasks.geometry.camera import PinholeCamera
+from tasks.segmentation.labels import NYU40_ID as L
+from tasks.segmentation.labels import NYU40_PALETTE
+from tasks.metrics.semantic import confusion_matrix, iou_per_class, miou
 
 CAM = PinholeCamera(160, 120, 131.25, 131.25, 79.5, 59.5)
 DEPTH = np.full((120, 160), 2.0, np.float32)

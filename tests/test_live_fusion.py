@@ -1,4 +1,4 @@
-"""Fusion beside the tracker (tasks/live_fusion.py): the same volume as fusing after tracking."""
+"""Fusion beside the tracker (tasks/mapping/live_fusion.py): the same volume as fusing after tracking."""
 
 import multiprocessing
 import os
@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from tasks.camera import PinholeCamera
-from tasks.live_fusion import LiveFusion, can_start_processes
-from tasks.mesh_metrics import canonical_triangles
-from tasks.tsdf_mesh import TSDFParams, fuse_tsdf
+from tasks.geometry.camera import PinholeCamera
+from tasks.mapping.live_fusion import LiveFusion, can_start_processes
+from tasks.metrics.mesh import canonical_triangles
+from tasks.mapping.tsdf_mesh import TSDFParams, fuse_tsdf
 from tests.scenes import box_room_scene, orbit_poses, render_depth
 
 CAM = PinholeCamera(160, 120, 131.25, 131.25, 79.5, 59.5)

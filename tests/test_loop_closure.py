@@ -1,4 +1,4 @@
-"""Loop closure over keyframes (tasks.loop_closure): ICP-verified loops and Open3D's pose graph.
+"""Loop closure over keyframes (tasks.tracking.loop_closure): ICP-verified loops and Open3D's pose graph.
 
 The keyframes are exact 320x240 renders of the box room of tests/scenes.py along a circle walked
 1.25 times, so the last keyframes see what the first ones saw. Drift is injected into the
@@ -8,11 +8,11 @@ odometry (the tracked keyframe poses): each relative motion is perturbed by ~1 c
 import numpy as np
 import pytest
 
-from tasks.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
-from tasks.loop_closure import (
+from tasks.tracking.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
+from tasks.tracking.loop_closure import (
     LoopClosureParams, close_loops, correct_poses, information_matrix, optimise_pose_graph, verify_loop,
 )  # fmt: skip
-from tasks.trajectory_metrics import absolute_trajectory_error
+from tasks.metrics.trajectory import absolute_trajectory_error
 from tests.scenes import box_room_scene, look_at
 from tests.test_icp_tracker import CAM, render_rgbd
 

@@ -1,11 +1,11 @@
-"""Mask consistency without ground truth (tasks/mask_agreement.py): keyframes that see the same
+"""Mask consistency without ground truth (tasks/metrics/mask_agreement.py): keyframes that see the same
 vertex should label it the same; abstaining is a disagreement, not a way to score."""
 
 import numpy as np
 import pytest
 
-from tasks.camera import PinholeCamera
-from tasks.mask_agreement import agreement_scores, vertex_sample
+from tasks.geometry.camera import PinholeCamera
+from tasks.metrics.mask_agreement import agreement_scores, vertex_sample
 
 CAM = PinholeCamera(fx=40.0, fy=40.0, cx=15.5, cy=11.5, width=32, height=24)
 

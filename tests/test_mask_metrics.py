@@ -1,10 +1,10 @@
-"""2D mask scores, cross-view consistency and 3D instance AP (tasks/mask_metrics.py)."""
+"""2D mask scores, cross-view consistency and 3D instance AP (tasks/metrics/masks.py)."""
 
 import numpy as np
 import pytest
 
-from tasks.labels import NYU40_ID as L
-from tasks.mask_metrics import (ConsistencyParams, ConsistencyTracker, MaskScorer, PredictedInstance, ap_metrics,
+from tasks.segmentation.labels import NYU40_ID as L
+from tasks.metrics.masks import (ConsistencyParams, ConsistencyTracker, MaskScorer, PredictedInstance, ap_metrics,
                                 cross_view_consistency, instance_ap, mask_scores, transferred_instances)
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.camera import PinholeCamera
-from tasks.mesh_metrics import (
+from tasks.geometry.camera import PinholeCamera
+from tasks.metrics.mesh import (
     observed_mask,
     point_to_mesh_distance,
     reconstruction_metrics,

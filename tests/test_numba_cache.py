@@ -2,7 +2,7 @@
 
 numba 0.68 runs other code for a ``parallel=True, fastmath=True`` kernel when it was just compiled
 than when it was loaded from the cache: a cold run's poses differed from a warm run's by ~5e-9
-and mesh vertices moved. ``tasks.icp_kernels.PAR_OPTS`` keeps value-changing fast-math flags out
+and mesh vertices moved. ``tasks.tracking.icp_kernels.PAR_OPTS`` keeps value-changing fast-math flags out
 of the parallel kernels; these tests hold that, once by the flags and once by running kernels in
 a child process on an empty cache and again on the cache it left.
 """
@@ -28,7 +28,9 @@ def _dispatchers(module):
 
 
 def test_parallel_kernels_use_no_value_changing_fastmath():
-    from tasks import depth_kernels, geometric_segmentation, icp_frames, icp_kernels, icp_tracker
+    from tasks.geometry import depth_kernels
+    from tasks.segmentation import geometric_segmentation
+    from tasks.tracking import icp_frames, icp_kernels, icp_tracker
 
     checked = 0
     for module in (icp_kernels, icp_frames, icp_tracker, depth_kernels, geometric_segmentation):
@@ -48,7 +50,7 @@ _CHILD = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from tasks import icp_frames as F, icp_kernels as K
+    from tasks.tracking import icp_frames as F, icp_kernels as K
 
     h, w, f, cx, cy = 120, 160, 131.25, 79.5, 59.5
     v, u = np.mgrid[0:h, 0:w]
@@ -88,7 +90,7 @@ _TRACK = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from tasks.icp_tracker import ICPParams, track_icp
+    from tasks.tracking.icp_tracker import ICPParams, track_icp
     from tests.scenes import box_room_scene
     from tests.test_icp_tracker import CAM, render_rgbd, trajectory
 
@@ -122,10 +124,10 @@ _WARM_UP = textwrap.dedent(
     """
     import json, sys
     from numba.core.registry import CPUDispatcher
-    from tasks import icp_frames, icp_kernels, icp_structure, icp_tracker
-    from tasks.camera import PinholeCamera
-    from tasks.icp_tracker import ICPParams, track_icp
-    from tasks.icp_warmup import warm_up
+    from tasks.tracking import icp_frames, icp_kernels, icp_structure, icp_tracker
+    from tasks.geometry.camera import PinholeCamera
+    from tasks.tracking.icp_tracker import ICPParams, track_icp
+    from tasks.tracking.icp_warmup import warm_up
     from tests.scenes import box_room_scene
     from tests.test_icp_tracker import CAM, render_rgbd, trajectory
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence
-from tasks.tracking import OdometryParams, openmp_threads, track_rgbd_odometry
+from tasks.tracking.poses import OdometryParams, openmp_threads, track_rgbd_odometry
 
 import open3d  # noqa: F401  (loads the libgomp Open3D runs on)
 

@@ -1,4 +1,4 @@
-"""Relocalisation of lost frames (tasks.relocalisation, used by tasks.icp_tracker).
+"""Relocalisation of lost frames (tasks.tracking.relocalisation, used by tasks.tracking.icp_tracker).
 
 Exact 320x240 renders of the box room of tests/scenes.py, painted with 7 cm blocks of random grey
 so that ORB finds corners (the smooth texture of test_icp_tracker has none).
@@ -7,9 +7,9 @@ so that ORB finds corners (the smooth texture of test_icp_tracker has none).
 import numpy as np
 import pytest
 
-from tasks import relocalisation as R
-from tasks.icp_tracker import ICPParams, ICPTracker, track_icp
-from tasks.trajectory_metrics import absolute_trajectory_error
+from tasks.tracking import relocalisation as R
+from tasks.tracking.icp_tracker import ICPParams, ICPTracker, track_icp
+from tasks.metrics.trajectory import absolute_trajectory_error
 from tests.scenes import box_room_scene, look_at, render_depth
 from tests.test_icp_tracker import CAM, relative_errors
 

@@ -1,8 +1,8 @@
-"""The score step's glue (tasks/scoring.py)."""
+"""The score step's glue (tasks/metrics/scoring.py)."""
 
 import numpy as np
 
-from tasks.scoring import pose_alignment
+from tasks.metrics.scoring import pose_alignment
 
 
 def test_mesh_alignment_uses_orientations_so_a_straight_path_is_not_ambiguous():

@@ -1,16 +1,16 @@
-"""The ``model`` segmenter (tasks/segmenter_model.py): YOLO-seg ONNX decoding (v8 and v5 layouts) and plumbing."""
+"""The ``model`` segmenter (tasks/segmentation/segmenter_model.py): YOLO-seg ONNX decoding (v8 and v5 layouts) and plumbing."""
 
 import csv
 
 import numpy as np
 import pytest
 
-from tasks.labels import NYU40_ID as L
-from tasks.labels import NYU40_NAMES
-from tasks.segmenter_model import (DEFAULT_CLASS_MAP, ModelParams, ModelSegmenter, decode, find_layout,
+from tasks.segmentation.labels import NYU40_ID as L
+from tasks.segmentation.labels import NYU40_NAMES
+from tasks.segmentation.segmenter_model import (DEFAULT_CLASS_MAP, ModelParams, ModelSegmenter, decode, find_layout,
                                    letterbox_geometry, letterbox_image, nms, read_class_map)
-from tasks.segmenters import make_segmenter
-from tasks.sequence import Frame
+from tasks.segmentation.segmenters import make_segmenter
+from tasks.geometry.sequence import Frame
 
 COCO = {"car": 2, "chair": 56, "couch": 57, "bed": 59, "tv": 62}  # model class indices
 
@@ -319,7 +319,7 @@ def test_model_errors_name_the_file(tmp_path, tiny_model):
 def test_the_segment_step_key_follows_the_weights_bytes(tmp_path, tiny_model):
     import shutil
 
-    from tasks.segmenters import backend_version
+    from tasks.segmentation.segmenters import backend_version
 
     p = shutil.copy(tiny_model, tmp_path / "m.onnx")
     v1 = backend_version({"backend": "model", "path": str(p)})

@@ -1,15 +1,15 @@
-"""The learned-segmentation interface, its oracle and simulated backends, and R* (tasks/segmenters.py,
-tasks/segmenter_sim.py, tasks/view_quality.py)."""
+"""The learned-segmentation interface, its oracle and simulated backends, and R* (tasks/segmentation/segmenters.py,
+tasks/segmentation/segmenter_sim.py, tasks/segmentation/view_quality.py)."""
 
 import numpy as np
 import pytest
 
-from tasks.labels import NYU40_ID as L
-from tasks.segmenter_sim import CONFUSIONS, SimulatedParams, correlated_uniform, corrupt, wrong_class
-from tasks.segmenters import (SEGMENTERS, OracleSegmenter, SegmentationResult, SimulatedSegmenter,
+from tasks.segmentation.labels import NYU40_ID as L
+from tasks.segmentation.segmenter_sim import CONFUSIONS, SimulatedParams, correlated_uniform, corrupt, wrong_class
+from tasks.segmentation.segmenters import (SEGMENTERS, OracleSegmenter, SegmentationResult, SimulatedSegmenter,
                               filter_segmentation, from_ground_truth, make_segmenter)
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence
-from tasks.view_quality import partial_view_scores
+from tasks.segmentation.view_quality import partial_view_scores
 
 
 @pytest.fixture(scope="module")

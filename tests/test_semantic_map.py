@@ -1,16 +1,16 @@
-"""The sparse semantic object map and label propagation (tasks/semantic_map.py)."""
+"""The sparse semantic object map and label propagation (tasks/segmentation/semantic_map.py)."""
 
 import dataclasses
 
 import numpy as np
 import pytest
 
-from tasks.camera import PinholeCamera
-from tasks.geometric_segmentation import GeometricSegParams, segment_depth
-from tasks.labels import NYU40_ID as L
-from tasks.segmenter_sim import SimulatedParams
-from tasks.segmenters import SegmentationResult, SimulatedSegmenter, filter_segmentation, from_ground_truth
-from tasks.semantic_map import (PropagationParams, SemanticObjectMap, pack_keys, pixel_voxel_keys, propagate,
+from tasks.geometry.camera import PinholeCamera
+from tasks.segmentation.geometric_segmentation import GeometricSegParams, segment_depth
+from tasks.segmentation.labels import NYU40_ID as L
+from tasks.segmentation.segmenter_sim import SimulatedParams
+from tasks.segmentation.segmenters import SegmentationResult, SimulatedSegmenter, filter_segmentation, from_ground_truth
+from tasks.segmentation.semantic_map import (PropagationParams, SemanticObjectMap, pack_keys, pixel_voxel_keys, propagate,
                                 unpack_keys)
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence
 

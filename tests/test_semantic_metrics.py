@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.labels import SCANNET20_IDS, SCANNET20_SHORT
-from tasks.semantic_metrics import (
+from tasks.segmentation.labels import SCANNET20_IDS, SCANNET20_SHORT
+from tasks.metrics.semantic import (
     TABLE2_COLUMNS,
     accuracy_per_class,
     confusion_matrix,

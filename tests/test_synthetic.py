@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from tasks.camera import backproject, is_rigid, transform
-from tasks.labels import NYU40_ID, NYU40_NAMES, SCANNET20_IDS
+from tasks.geometry.camera import backproject, is_rigid, transform
+from tasks.segmentation.labels import NYU40_ID, NYU40_NAMES, SCANNET20_IDS
 from tasks.synthetic import (
     Scene, SceneRenderer, SensorModel, SyntheticConfig, camera_path, generate_scene, look_pose, open_synthetic_sequence,
 )  # fmt: skip
@@ -96,7 +96,7 @@ def test_frame_does_not_depend_on_the_shading_split(monkeypatch):
 
 
 def test_frames_read_two_at_once_are_the_frames_in_order():
-    from tasks.frames import read_checked_frames
+    from tasks.geometry.frames import read_checked_frames
 
     cfg = SyntheticConfig(seed=2, num_frames=5, **SMALL)
     seq = open_synthetic_sequence(cfg)

@@ -1,12 +1,12 @@
-"""The per-class table (tasks/tables.py): the paper's Table II layout from confusion matrices."""
+"""The per-class table (tasks/metrics/tables.py): the paper's Table II layout from confusion matrices."""
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from tasks.labels import NYU40_ID as L
-from tasks.semantic_metrics import confusion_matrix
-from tasks.tables import COLUMNS, table2, write_table2_csv
+from tasks.segmentation.labels import NYU40_ID as L
+from tasks.metrics.semantic import confusion_matrix
+from tasks.metrics.tables import COLUMNS, table2, write_table2_csv
 
 
 def _confusion():

@@ -1,11 +1,11 @@
-"""Pose estimation (tasks/tracking.py): the RGB-D tracker and trajectory import."""
+"""Pose estimation (tasks/tracking/poses.py): the RGB-D tracker and trajectory import."""
 
 import numpy as np
 import pytest
 
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence
-from tasks.trajectory_metrics import absolute_trajectory_error
-from tasks.tracking import OdometryParams, poses_from_trajectory, track_rgbd_odometry
+from tasks.metrics.trajectory import absolute_trajectory_error
+from tasks.tracking.poses import OdometryParams, poses_from_trajectory, track_rgbd_odometry
 
 CFG = SyntheticConfig(seed=3, num_frames=12, width=160, height=120)
 
@@ -74,7 +74,7 @@ def test_prefetch_keeps_order_raises_and_stops_early():
 
     import pytest
 
-    from tasks.frames import prefetch
+    from tasks.geometry.frames import prefetch
 
     stats: dict = {}
     assert list(prefetch(iter(range(50)), 3, stats)) == list(range(50))

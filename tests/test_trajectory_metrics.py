@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tasks.trajectory_metrics import (
+from tasks.metrics.trajectory import (
     absolute_trajectory_error,
     associate,
     relative_pose_error,

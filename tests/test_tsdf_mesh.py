@@ -1,10 +1,10 @@
-"""TSDF fusion + marching cubes (tasks/tsdf_mesh.py)."""
+"""TSDF fusion + marching cubes (tasks/mapping/tsdf_mesh.py)."""
 
 import numpy as np
 import pytest
 
-from tasks.camera import PinholeCamera
-from tasks.tsdf_mesh import TSDFParams, fuse_tsdf
+from tasks.geometry.camera import PinholeCamera
+from tasks.mapping.tsdf_mesh import TSDFParams, fuse_tsdf
 from tests.scenes import box_room_scene, orbit_poses, render_depth
 
 CAM = PinholeCamera(320, 240, 262.5, 262.5, 159.5, 119.5)
@@ -50,7 +50,7 @@ def test_mesh_colours_come_from_the_frames(exact_frames):
 
 
 def test_depth_goes_to_open3d_as_rounded_millimetres_with_nan_and_negative_as_no_measurement():
-    from tasks.tsdf_mesh import depth_to_mm
+    from tasks.mapping.tsdf_mesh import depth_to_mm
 
     d = np.array([[np.nan, -0.5, 0.0, 0.0004, 0.0005, 0.0015, 0.0025, 1.2344, 1.2346, 65.534, 70.0, np.inf]], np.float32)
     out = np.empty(d.shape, np.uint16)

@@ -1,4 +1,4 @@
-# Label fusion of the consistent masks onto the TSDF mesh (tasks/label_fusion.py).
+# Label fusion of the consistent masks onto the TSDF mesh (tasks/segmentation/label_fusion.py).
 mode: count              # count | bayes (probability-weighted votes)
 depth_tol_m: 0.05        # a vertex is seen in a keyframe when |depth - z| < tol_m + tol_rel * z
 depth_tol_rel: 0.02

@@ -1,6 +1,6 @@
-# R_d, R* and the sparse semantic object map (tasks/geometric_segmentation.py, tasks/segmenters.py,
-# tasks/semantic_map.py). t_iou / t_p1 / t_p2 as the paper; the other rules are the tuning measured
-# by benchmarks/masks.py (see tasks/semantic_objects.py:PropagationParams).
+# R_d, R* and the sparse semantic object map (tasks/segmentation/geometric_segmentation.py, tasks/segmentation/segmenters.py,
+# tasks/segmentation/semantic_map.py). t_iou / t_p1 / t_p2 as the paper; the other rules are the tuning measured
+# by benchmarks/masks.py (see tasks/segmentation/semantic_objects.py:PropagationParams).
 t_iou: 0.4
 t_p1: 0.9
 t_p2: 0.7

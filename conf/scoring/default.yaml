@@ -1,4 +1,4 @@
-# tasks/scoring.py
+# tasks/metrics/scoring.py
 threshold_m: 0.05             # precision / recall / F-score distance
 gt_density_per_m2: 2500       # ground-truth surface samples per m^2 (2 cm spacing)
 visibility_frame_stride: 5    # frames used to decide which GT surface was observed

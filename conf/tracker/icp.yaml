@@ -1,5 +1,5 @@
-# Depth-only coarse-to-fine point-to-plane ICP, frame-to-keyframe, numba kernels (tasks/icp_tracker.py).
-# Every field of tasks.icp_tracker.ICPParams can be set here; the defaults are documented there.
+# Depth-only coarse-to-fine point-to-plane ICP, frame-to-keyframe, numba kernels (tasks/tracking/icp_tracker.py).
+# Every field of tasks.tracking.icp_tracker.ICPParams can be set here; the defaults are documented there.
 method: icp
 icp:
   pyramid_levels: 4          # 640x480 input: 320x240, 160x120, 80x60, 40x30
@@ -18,7 +18,7 @@ icp:
   keyframe_min_overlap: 0.5
   manhattan_weight: 0.0      # Manhattan rotation prior (0 = off)
   num_threads: 1
-  relocalisation:              # lost frames: ORB + pycolmap RANSAC PnP against keyframes, then ICP (tasks/relocalisation.py)
+  relocalisation:              # lost frames: ORB + pycolmap RANSAC PnP against keyframes, then ICP (tasks/tracking/relocalisation.py)
     enabled: true
-  loop_closure:                # keyframe pose graph, Open3D LM + line process (tasks/loop_closure.py); poses artifact holds the corrected poses
+  loop_closure:                # keyframe pose graph, Open3D LM + line process (tasks/tracking/loop_closure.py); poses artifact holds the corrected poses
     enabled: false

@@ -1,4 +1,4 @@
-# Open3D tensor multi-scale hybrid RGB-D odometry, frame-to-keyframe (tasks/tracking.py).
+# Open3D tensor multi-scale hybrid RGB-D odometry, frame-to-keyframe (tasks/tracking/poses.py).
 method: rgbd_odometry
 odometry:
   scale: 0.5                 # track at half resolution (320x240 for 640x480 input)

@@ -1,4 +1,4 @@
-# TSDF fusion (Open3D VoxelBlockGrid, CPU) + marching cubes (tasks/tsdf_mesh.py).
+# TSDF fusion (Open3D VoxelBlockGrid, CPU) + marching cubes (tasks/mapping/tsdf_mesh.py).
 voxel_size: 0.02       # metres
 trunc_voxels: 4.0      # truncation = trunc_voxels * voxel_size
 depth_max: 4.0         # metres

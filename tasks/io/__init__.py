@@ -1,4 +1,4 @@
-"""Dataset readers: one module per official layout, each returning a ``tasks.sequence.RGBDSequence``.
+"""Dataset readers: one module per official layout, each returning a ``tasks.geometry.sequence.RGBDSequence``.
 
 ``open_sequence(dataset, root, scene, **options)`` and ``list_scenes(dataset, root, split)`` reach
 every reader by name (``READERS``). Every reader takes the common overrides ``depth_scale``,
@@ -20,7 +20,7 @@ from tasks.io.rscan import list_rscan_scenes, open_rscan
 from tasks.io.scannet import list_scannet_scenes, open_scannet
 from tasks.io.sevenscenes import list_sevenscenes_scenes, open_sevenscenes
 from tasks.io.tum import list_tum_scenes, open_icl_nuim, open_tum
-from tasks.sequence import RGBDSequence
+from tasks.geometry.sequence import RGBDSequence
 
 
 @dataclass(frozen=True)

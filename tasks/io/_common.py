@@ -20,8 +20,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from tasks.camera import PinholeCamera
-from tasks.sequence import Frame, RGBDSequence, SceneGroundTruth, empty_sequence_error
+from tasks.geometry.camera import PinholeCamera
+from tasks.geometry.sequence import Frame, RGBDSequence, SceneGroundTruth, empty_sequence_error
 
 DEFAULT_FPS = 30.0  # timestamps of formats without any: frame number / 30 Hz
 _INTRINSIC_KEYS = ("fx", "fy", "cx", "cy")

@@ -27,11 +27,11 @@ from typing import Optional
 
 import numpy as np
 
-from tasks.camera import PinholeCamera
+from tasks.geometry.camera import PinholeCamera
 from tasks.io import _common as C
 from tasks.io.images import read_color, read_depth
 from tasks.io.trajectory import read_redwood_log
-from tasks.sequence import Frame, RGBDSequence
+from tasks.geometry.sequence import Frame, RGBDSequence
 
 PRIMESENSE = (640, 480, 525.0, 525.0, 319.5, 239.5)
 COLOR_DIRS = ("image", "color", "rgb")

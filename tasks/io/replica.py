@@ -7,7 +7,7 @@ these renders: 1200x680, fx = fy = 600, cx = 599.5, cy = 339.5, scale 6553.5).
 
 Pixel centres: these renders put pixel centres at ``u + 0.5`` (DESIGN.md: on Replica that half
 pixel alone moved the mean surface error from 0.6 mm to 1.7 mm). semrecon puts them at integer
-``u`` (``tasks.camera``), so the reader subtracts ``pixel_center_offset`` (default 0.5) from the
+``u`` (``tasks.geometry.camera``), so the reader subtracts ``pixel_center_offset`` (default 0.5) from the
 file's cx and cy; pass ``pixel_center_offset=0`` to keep the published numbers. An ``intrinsics``
 override is taken as already in semrecon's convention (no offset applied to it).
 No timestamps: frame i gets i / 30 s.
@@ -26,11 +26,11 @@ from typing import Optional
 
 import numpy as np
 
-from tasks.camera import PinholeCamera, check_pose
+from tasks.geometry.camera import PinholeCamera, check_pose
 from tasks.io import _common as C
 from tasks.io.images import read_color, read_depth
 from tasks.io.meshfiles import read_ply_mesh
-from tasks.sequence import Frame, RGBDSequence, SceneGroundTruth
+from tasks.geometry.sequence import Frame, RGBDSequence, SceneGroundTruth
 
 NICE_SLAM_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
 

@@ -39,11 +39,11 @@ from typing import Optional
 
 import numpy as np
 
-from tasks.camera import PinholeCamera, check_pose
+from tasks.geometry.camera import PinholeCamera, check_pose
 from tasks.io import _common as C
 from tasks.io.images import decode_color, decode_depth
 from tasks.io.meshfiles import read_obj, read_ply_mesh
-from tasks.sequence import Frame, RGBDSequence, SceneGroundTruth
+from tasks.geometry.sequence import Frame, RGBDSequence, SceneGroundTruth
 
 MAPPING_NAME = "3RScan.v2 Semantic Classes - Mapping.csv"
 # Camera rotation of rotate_upright: p_stored = R_UPRIGHT @ p_upright.

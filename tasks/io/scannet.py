@@ -38,13 +38,13 @@ from typing import Optional
 
 import numpy as np
 
-from tasks.camera import PinholeCamera
+from tasks.geometry.camera import PinholeCamera
 from tasks.io import _common as C
 from tasks.io.images import decode_label_image, depth_to_metres, read_color, read_depth
 from tasks.io.meshfiles import read_ply, read_ply_mesh
 from tasks.io.scannet_sens import SensIndex, read_sens_frame, read_sens_index  # noqa: F401 (re-exported)
 from tasks.io.trajectory import read_scannet_pose
-from tasks.sequence import Frame, RGBDSequence, SceneGroundTruth
+from tasks.geometry.sequence import Frame, RGBDSequence, SceneGroundTruth
 
 LABEL_MAP_NAME = "scannetv2-labels.combined.tsv"
 

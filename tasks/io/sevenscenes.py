@@ -3,7 +3,7 @@
 * colour ``frame-N.color.png`` (or ``.jpg``), 640x480 8-bit; depth ``frame-N.depth.png``, 640x480
   uint16 millimetres, 65535 = invalid (as 0); ``frame-N.pose.txt`` 4x4 camera-to-world, metres.
 * The official pose files' rotations are orthonormal only to 1e-4..4e-4 (det 0.9995-0.9999): each
-  is replaced by the nearest rotation (``tasks.camera.nearest_rigid``, up to 1e-2 off) and the
+  is replaced by the nearest rotation (``tasks.geometry.camera.nearest_rigid``, up to 1e-2 off) and the
   largest change to a rotation entry over the selected frames is ``seq.attrs["pose_correction_max"]``.
   The poses are read when the sequence is opened; a missing or broken pose file fails its own
   frame when loaded (so ``dataset.on_bad_frame=skip`` can skip it), frame 0 included.
@@ -28,11 +28,11 @@ from typing import Optional
 
 import numpy as np
 
-from tasks.camera import PinholeCamera
+from tasks.geometry.camera import PinholeCamera
 from tasks.io import _common as C
 from tasks.io.images import read_color, read_depth
 from tasks.io.trajectory import read_matrix_pose
-from tasks.sequence import Frame, RGBDSequence
+from tasks.geometry.sequence import Frame, RGBDSequence
 
 SEVENSCENES_INTRINSICS = (585.0, 585.0, 320.0, 240.0)
 SEVENSCENES_SIZE = (640, 480)

@@ -1,6 +1,6 @@
 """Trajectory files in the formats other systems write: TUM text, Redwood ``.log``, ScanNet ``pose/``.
 
-All poses are camera-to-world 4x4 (metres), as in ``tasks.camera``.
+All poses are camera-to-world 4x4 (metres), as in ``tasks.geometry.camera``.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.camera import check_pose, matrix_to_quaternion, nearest_rigid, quaternion_to_matrix
+from tasks.geometry.camera import check_pose, matrix_to_quaternion, nearest_rigid, quaternion_to_matrix
 
 
 def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -85,7 +85,7 @@ def write_redwood_log(path: str | Path, poses: np.ndarray) -> None:
 def read_matrix_pose(path: str | Path) -> tuple[np.ndarray, float]:
     """``(pose, correction)`` of a text file of 4 rows of 4 numbers, camera-to-world (ScanNet
     ``pose/N.txt``, 7-Scenes ``frame-N.pose.txt``): the rotation re-orthonormalised as
-    ``tasks.camera.nearest_rigid`` does, and the largest change it made to a rotation entry.
+    ``tasks.geometry.camera.nearest_rigid`` does, and the largest change it made to a rotation entry.
     Invalid poses, which ScanNet writes as ``-inf``, come back as a matrix of NaN (correction 0)
     so callers can count and skip them."""
     path = Path(path)

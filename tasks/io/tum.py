@@ -36,12 +36,12 @@ from typing import Optional
 
 import numpy as np
 
-from tasks import trajectory_metrics
-from tasks.camera import PinholeCamera
+from tasks.metrics import trajectory as trajectory_metrics
+from tasks.geometry.camera import PinholeCamera
 from tasks.io import _common as C
 from tasks.io.images import read_color, read_depth
 from tasks.io.trajectory import read_tum_trajectory
-from tasks.sequence import Frame, RGBDSequence
+from tasks.geometry.sequence import Frame, RGBDSequence
 
 TUM_INTRINSICS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
@@ -75,7 +75,7 @@ def read_file_list(path: str | Path) -> list[tuple[float, list[str]]]:
 
 def associate(first, second, max_difference: float = 0.02, offset: float = 0.0) -> list[tuple[int, int]]:
     """Index pairs ``(i, j)`` of stamps ``first[i]`` and ``second[j] + offset`` paired as TUM's
-    ``associate.py`` does (see ``tasks.trajectory_metrics.associate``), sorted by ``first``."""
+    ``associate.py`` does (see ``tasks.metrics.trajectory.associate``), sorted by ``first``."""
     ia, ib = trajectory_metrics.associate(np.asarray(first, np.float64), np.asarray(second, np.float64), max_difference, offset)
     return [(int(i), int(j)) for i, j in zip(ia, ib)]
 

@@ -20,7 +20,7 @@ Semantic image encoding (``encode_semantic_image``), the network's 2D input:
   ``num_classes + 1`` channels (42 for NYU40). A learned embedding of the class map is the same
   thing as the first (linear) convolution applied to the one-hot channels, so no separate
   embedding layer is used.
-* ``"palette"``: the ScanNet NYU40 palette colour of each label (``tasks.labels``) in [0, 1]
+* ``"palette"``: the ScanNet NYU40 palette colour of each label (``tasks.segmentation.labels``) in [0, 1]
   and R_p: 4 channels (a compact encoding that keeps an RGB-like input for ImageNet weights).
 
 R_p is taken as given (one probability per pixel, 0 where nothing was detected is natural).
@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tasks.labels import NYU40_PALETTE
+from tasks.segmentation.labels import NYU40_PALETTE
 
 PYRAMID_STRIDES = (32, 16, 8, 4)  # image stride of the paper's levels L1..L4
 

@@ -10,7 +10,7 @@ Conventions (shared with ``tasks.nn.sparse_tensor.voxelize`` and ``tasks.nn.sp_b
   inside the key range whatever the scene's world position;
 * voxel features: mean colour per voxel in [-0.5, 0.5] (MinkowskiNet's ``color - 0.5``
   convention), then, when given, the mean unit normal (renormalised);
-* targets: ScanNet-20 train ids 0..19 (the order of ``tasks.labels.SCANNET20_IDS``),
+* targets: ScanNet-20 train ids 0..19 (the order of ``tasks.segmentation.labels.SCANNET20_IDS``),
   ``IGNORE_INDEX`` (-100, torch's ``cross_entropy`` default) where there is no target.
 """
 
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from tasks.camera import PinholeCamera
-from tasks.labels import SCANNET20_IDS
+from tasks.geometry.camera import PinholeCamera
+from tasks.segmentation.labels import SCANNET20_IDS
 from tasks.nn.network_config import NetworkConfig
 from tasks.nn.sp_block import Views
 from tasks.nn.sparse import SparseTensor
@@ -121,7 +121,7 @@ def point_targets(points: np.ndarray, gt_vertices: np.ndarray, gt_labels_nyu40: 
                   max_distance: float) -> np.ndarray:
     """Train id (P,) int64 of each point: that of the nearest ground-truth vertex within
     ``max_distance`` m, ``IGNORE_INDEX`` when there is none or its class is not scored."""
-    from tasks.label_fusion import nearest_vertex  # scipy's KD-tree, imported where used
+    from tasks.segmentation.label_fusion import nearest_vertex  # scipy's KD-tree, imported where used
 
     gt_labels = np.asarray(gt_labels_nyu40)
     if len(gt_labels) != len(gt_vertices):

@@ -68,7 +68,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from tasks.labels import SCANNET20_IDS
+from tasks.segmentation.labels import SCANNET20_IDS
 from tasks.nn.minkunet import MinkUNet
 from tasks.nn.network_config import (FINE_LEVEL, PAPER_LEVELS, NetworkConfig, SPBlockConfig,
                                      encoder_level, network_config)

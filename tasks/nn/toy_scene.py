@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from tasks.labels import NYU40_ID, NYU40_PALETTE, SCANNET20_IDS
+from tasks.segmentation.labels import NYU40_ID, NYU40_PALETTE, SCANNET20_IDS
 from tasks.nn.sparse import SparseTensor, voxelize
 from tasks.nn.sp_block import Views
 

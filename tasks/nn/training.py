@@ -27,8 +27,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from tasks import semantic_metrics
-from tasks.camera import PinholeCamera
+from tasks.metrics import semantic as semantic_metrics
+from tasks.geometry.camera import PinholeCamera
 from tasks.nn.checkpoints import without_later_defaults
 from tasks.nn.network_config import NetworkConfig
 from tasks.nn.scene_inputs import (IGNORE_INDEX, NUM_TRAIN_CLASSES, VoxelInput, make_views,
@@ -356,7 +356,7 @@ def training_views(model: SemanticReconNet, sample: SceneSample, params: "TrainP
 # -- evaluation -----------------------------------------------------------------------------------
 def voxel_confusion(pred_train_ids, target_train_ids) -> np.ndarray:
     """ScanNet-20 confusion (20, 21) of per-voxel predictions against targets (train ids;
-    ``IGNORE_INDEX`` targets count nowhere), by ``tasks.semantic_metrics``' rules."""
+    ``IGNORE_INDEX`` targets count nowhere), by ``tasks.metrics.semantic``' rules."""
     return semantic_metrics.confusion_matrix(train_ids_to_nyu40(target_train_ids),
                                              train_ids_to_nyu40(pred_train_ids))
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
-from tasks.camera import PinholeCamera
+from tasks.geometry.camera import PinholeCamera
 
 ROOM_TYPES = ("bedroom", "living", "office", "kitchen", "bathroom")
 FOOTPRINTS = ("rect", "L", "oblique")

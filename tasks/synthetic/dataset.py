@@ -12,7 +12,7 @@ import threading
 
 import numpy as np
 
-from tasks.sequence import Frame, RGBDSequence, SceneGroundTruth
+from tasks.geometry.sequence import Frame, RGBDSequence, SceneGroundTruth
 from tasks.synthetic.config import SyntheticConfig
 from tasks.synthetic.render import SceneRenderer, SensorModel
 from tasks.synthetic.scene import Scene, ground_truth, scene_mesh

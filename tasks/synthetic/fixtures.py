@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.labels import NYU40_ID as L
+from tasks.segmentation.labels import NYU40_ID as L
 from tasks.synthetic.appearance import Material, material
 from tasks.synthetic.furniture import Template, casework
 from tasks.synthetic.geometry import pose_matrix

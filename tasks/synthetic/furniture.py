@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tasks.labels import NYU40_ID as L
+from tasks.segmentation.labels import NYU40_ID as L
 from tasks.synthetic.appearance import Material, material
 from tasks.synthetic.geometry import OBB, pose_matrix, rot_x, yaw_matrix
 from tasks.synthetic.meshes import Part, box, cylinder

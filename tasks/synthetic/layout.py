@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.labels import NYU40_ID as L
+from tasks.segmentation.labels import NYU40_ID as L
 from tasks.synthetic import props as pr
 from tasks.synthetic.appearance import Lighting, material
 from tasks.synthetic.config import FOOTPRINTS, ROOM_TYPES, SyntheticConfig

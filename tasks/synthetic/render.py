@@ -1,7 +1,7 @@
 """Rendering of the synthetic rooms with Open3D's RaycastingScene: z-depth, NYU40 labels,
 instance ids and shaded colour, plus a Kinect-like depth noise model.
 
-Rays are built here with pixel centres at INTEGER coordinates (``tasks.camera``): the camera-frame
+Rays are built here with pixel centres at INTEGER coordinates (``tasks.geometry.camera``): the camera-frame
 direction of pixel (u, v) is ((u - cx) / fx, (v - cy) / fy, 1), so the hit distance along it is the
 z-depth. (Open3D's ``create_rays_pinhole`` would put the centres at u + 0.5.)
 
@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from tasks.camera import PinholeCamera
+from tasks.geometry.camera import PinholeCamera
 from tasks.synthetic import render_kernels as kernels
 from tasks.synthetic.appearance import _FLAT, _ROW, TEX_SIZE
 from tasks.synthetic.scene import Scene, SceneMesh, scene_mesh

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tasks.sequence import SceneGroundTruth
+from tasks.geometry.sequence import SceneGroundTruth
 from tasks.synthetic.appearance import Lighting, Material, MaterialTable, to_uint8
 from tasks.synthetic.geometry import OBB, stack_obbs
 from tasks.synthetic.meshes import MeshBuilder, Part

@@ -7,7 +7,7 @@ import pytest
 
 from flows.reconstruct import reconstruct
 from flows.store import ArtifactStore
-from tasks.camera import PinholeCamera
+from tasks.geometry.camera import PinholeCamera
 from tasks.io.trajectory import write_redwood_log
 from tests.scenes import box_room_scene, orbit_poses, render_depth
 

@@ -16,7 +16,7 @@ import pytest
 from flows.batch import batch_folder, run_batch, scene_names
 from flows.config import ROOT, compose
 from flows.store import ArtifactStore
-from tasks import semantic_metrics
+from tasks.metrics import semantic as semantic_metrics
 from tests.flows.conftest import SMALL
 
 FAST = ["dataset.num_frames=8"]  # the fast tests run several scenes: fewer frames than SMALL

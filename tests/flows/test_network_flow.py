@@ -8,7 +8,7 @@ import torch
 from flows.config import compose
 from flows.reconstruct import reconstruct, summary_lines
 from flows.store import ArtifactStore
-from tasks.label_fusion import read_labels_txt
+from tasks.segmentation.label_fusion import read_labels_txt
 from tasks.nn.checkpoints import save_checkpoint
 from tasks.nn.network_config import network_config
 from tasks.nn.sp_block import SemanticReconNet

@@ -11,7 +11,7 @@ import numpy as np
 from flows.catalog import open_run
 from flows.reconstruct import reconstruct
 from flows.report import render_points
-from tasks.labels import NYU40_PALETTE
+from tasks.segmentation.labels import NYU40_PALETTE
 
 
 def _linked_images(page_path):

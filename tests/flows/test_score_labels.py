@@ -9,7 +9,7 @@ import pytest
 from flows.config import compose
 from flows.reconstruct import reconstruct
 from flows.score_external import score_external
-from tasks.tables import COLUMNS
+from tasks.metrics.tables import COLUMNS
 from tests.flows.conftest import SMALL
 
 

@@ -12,7 +12,7 @@ import pytest
 
 from flows.config import CONF_DIR, ROOT, compose
 from flows.validation import ConfigError, config_problems, validate
-from tasks.camera import PinholeCamera
+from tasks.geometry.camera import PinholeCamera
 from tests.scenes import box_room_scene, orbit_poses, render_depth
 
 

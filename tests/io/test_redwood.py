@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from tasks.camera import backproject, project, transform
+from tasks.geometry.camera import backproject, project, transform
 from tasks.io import list_scenes, open_sequence
 from tasks.io.redwood import open_redwood
 from tasks.io.trajectory import write_redwood_log

@@ -6,7 +6,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from tasks.camera import backproject, transform
+from tasks.geometry.camera import backproject, transform
 from tasks.io import list_scenes, open_sequence
 from tasks.io.rscan import open_rscan, read_rscan_label_map
 

@@ -4,7 +4,7 @@ and the reader registry (``open_sequence`` / ``list_scenes`` / ``READERS``)."""
 import numpy as np
 import pytest
 
-from tasks.camera import matrix_to_quaternion, project, transform
+from tasks.geometry.camera import matrix_to_quaternion, project, transform
 from tasks.io import READERS, list_scenes, open_sequence
 from tasks.io.tum import associate, open_icl_nuim, open_tum, tum_intrinsics_for
 

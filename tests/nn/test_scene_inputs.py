@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from tasks.camera import PinholeCamera
-from tasks.labels import NYU40_ID, SCANNET20_IDS
+from tasks.geometry.camera import PinholeCamera
+from tasks.segmentation.labels import NYU40_ID, SCANNET20_IDS
 from tasks.nn.network_config import network_config
 from tasks.nn.scene_inputs import (IGNORE_INDEX, make_views, nyu40_to_train_ids, point_targets,
                                    select_views, train_ids_to_nyu40, voxel_targets,

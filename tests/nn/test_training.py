@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 import torch
 
-from tasks.camera import PinholeCamera
+from tasks.geometry.camera import PinholeCamera
 from tasks.nn.network_config import network_config
 from tasks.nn.scene_inputs import IGNORE_INDEX, VoxelInput
 from tasks.nn.toy_scene import make_toy_scene
