@@ -11,7 +11,10 @@ an uninterrupted run of the same seed, provided it runs with the same torch thre
 reductions are ordered by thread).
 
 Pure: arrays and dataclasses in, a model and a pandas table out; the only files are the
-checkpoint and ``metrics.csv`` in ``out_dir``.
+checkpoint (``tasks/nn/training_state.py``) and ``metrics.csv`` / ``metrics.png``
+(``tasks/nn/training_files.py``) in ``out_dir``. The scenes (``SceneSample``, ``Keyframes``) are
+in ``tasks/nn/train_samples.py``, their augmentation in ``tasks/nn/augment.py``; all are
+re-exported here.
 """
 
 from __future__ import annotations
@@ -28,65 +31,21 @@ import torch
 import torch.nn.functional as F
 
 from tasks.metrics import semantic as semantic_metrics
-from tasks.geometry.camera import PinholeCamera
+from tasks.nn.augment import Augment, augment_sample
 from tasks.nn.checkpoints import without_later_defaults
 from tasks.nn.network_config import NetworkConfig
-from tasks.nn.scene_inputs import (IGNORE_INDEX, NUM_TRAIN_CLASSES, VoxelInput, make_views,
-                                   select_views, train_ids_to_nyu40)
+from tasks.nn.scene_inputs import (IGNORE_INDEX, NUM_TRAIN_CLASSES, select_views,
+                                   train_ids_to_nyu40)
 from tasks.nn.sp_block import SemanticReconNet, SurfacePoints, Views
 from tasks.nn.sparse import SparseTensor
+from tasks.nn.train_samples import Keyframes, SceneSample
+from tasks.nn.training_files import (METRIC_COLUMNS, METRICS_FILE, PLOT_FILE,  # noqa: F401
+                                     plot_metrics, write_metrics)
 from tasks.nn.training_state import Progress, atomic_save, load_training_state, training_state
 
 VERSION = "1"
 STATE_FILE = "last.pt"
-METRICS_FILE = "metrics.csv"
-PLOT_FILE = "metrics.png"  # loss and mIoU per epoch, beside METRICS_FILE
 LR_SCHEDULES = ("constant", "poly", "cosine")
-METRIC_COLUMNS = ("epoch", "iterations", "train_loss", "train_miou", "train_macc", "val_miou",
-                  "val_macc", "seconds")
-
-
-@dataclass
-class Keyframes:
-    """The views a scene offers: NYU40 label maps (K, H, W) (0 = unsegmented), probability maps
-    (K, H, W) or None, camera-to-world ``poses`` (K, 4, 4), the maps' ``camera``, z-depth
-    (K, H, W) or None. Kept at the maps' resolution; ``views`` resizes only the chosen ones, so
-    a scene holds a few MB instead of K encoded 41-channel images."""
-
-    labels: np.ndarray
-    probabilities: np.ndarray | None
-    poses: np.ndarray
-    camera: PinholeCamera
-    depth: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return int(self.labels.shape[0])
-
-    def views(self, index: np.ndarray, config: NetworkConfig) -> Views:
-        pick = (lambda a: None if a is None else a[index])  # noqa: E731
-        return make_views(self.labels[index], pick(self.probabilities), self.poses[index],
-                          self.camera, pick(self.depth), config)
-
-
-@dataclass
-class SceneSample:
-    """One training / validation scene: its voxels (``origin`` must be the SP-Block's, 0 by
-    default), voxel targets (N,) ScanNet-20 train ids with ``IGNORE_INDEX``, its keyframes."""
-
-    name: str
-    voxels: VoxelInput
-    targets: np.ndarray
-    keyframes: Keyframes | None = None
-    points: tuple | None = None  # (P, 3) m, (P, C) features, (P,) train ids: re-voxelised by
-    #                              geometric augmentation (None: the voxel centres are)
-
-    def __post_init__(self) -> None:
-        if len(self.targets) != len(self.voxels):
-            raise ValueError(f"{self.name}: {len(self.targets)} targets for {len(self.voxels)} voxels")
-        if self.points is not None:
-            p, f, t = self.points
-            if not (len(p) == len(f) == len(t)) or f.shape[1] != self.voxels.feats.shape[1]:
-                raise ValueError(f"{self.name}: points, features and targets do not match")
 
 
 @dataclass(frozen=True)
@@ -205,143 +164,6 @@ def scene_views(model: SemanticReconNet, sample: SceneSample, num_views: int, mo
     return sample.keyframes.views(index, model.config) if len(index) else None
 
 
-# -- augmentation ---------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Augment:
-    """Training-time augmentation (MinkowskiNet-style), every draw from the training
-    ``torch.Generator`` (so a resumed run stays bit-identical). All off by default.
-
-    ``rotate``: a uniform angle in [0, 2 pi) about the vertical (z) axis through the scene's
-    centre (mean voxel centre in x, y); ``scale``: a uniform factor in [1 - scale, 1 + scale]
-    about the same point on z = 0. Both move the world: the scene's points (``SceneSample.points``
-    when kept, else the voxel centres, 2x2x2 sub-points each) and the views' camera-to-world
-    poses by the same similarity (camera rotations stay rotations, translations follow, depth is
-    multiplied by the scale, intrinsics unchanged: every voxel projects to the same pixel), then
-    the points are voxelised again (mean features, majority target). ``color_shift``: a
-    per-channel translation uniform in [-color_shift, color_shift] (colours in [0, 1] units);
-    ``color_noise``: per-voxel Gaussian noise of that std; ``color_drop``: the probability that
-    the scene's voxel colours are all replaced by their mean (geometry and views left to
-    classify); colours clamped to [-0.5, 0.5]. ``random_view_count``: each scene gets a uniform
-    number of views in 1..num_views instead of num_views."""
-
-    rotate: bool = False
-    scale: float = 0.0
-    color_shift: float = 0.0
-    color_noise: float = 0.0
-    color_drop: float = 0.0
-    random_view_count: bool = False
-
-    def __post_init__(self) -> None:
-        if not (0.0 <= self.scale < 1.0 and self.color_shift >= 0 and self.color_noise >= 0
-                and 0.0 <= self.color_drop <= 1.0):
-            raise ValueError(f"bad augmentation {self}")
-
-    @property
-    def geometric(self) -> bool:
-        return self.rotate or self.scale > 0
-
-    @property
-    def colour(self) -> bool:
-        return self.color_shift > 0 or self.color_noise > 0 or self.color_drop > 0
-
-
-def _uniform(gen: torch.Generator, size: int = 1) -> np.ndarray:
-    return torch.rand(size, generator=gen, dtype=torch.float64).numpy()
-
-
-def _revoxelize(points: np.ndarray, feats: np.ndarray, targets: np.ndarray, voxel_size: float,
-                origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Voxels (coords (N, 4), mean feats (N, C), majority targets (N,), the voxel row (P,) of
-    each point) of points with their features and train ids (``IGNORE_INDEX`` allowed), as
-    ``voxelize_points`` / ``voxel_targets`` (ties: the smaller id)."""
-    grid = np.floor((points - origin) / voxel_size).astype(np.int64)
-    lo = grid.min(axis=0)
-    g = grid - lo
-    dims = g.max(axis=0) + 1
-    keys = (g[:, 0] * dims[1] + g[:, 1]) * dims[2] + g[:, 2]
-    uniq, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    n = len(uniq)
-    sums = np.zeros((n, feats.shape[1]))
-    np.add.at(sums, inverse, feats)
-    out_feats = sums / counts[:, None]
-    if feats.shape[1] >= 6:  # normals: renormalised
-        nrm = out_feats[:, 3:6]
-        length = np.linalg.norm(nrm, axis=1, keepdims=True)
-        out_feats[:, 3:6] = np.where(length > 1e-9, nrm / np.maximum(length, 1e-9), 0.0)
-    ok = (targets >= 0) & (targets < NUM_TRAIN_CLASSES)
-    votes = np.bincount(inverse[ok] * NUM_TRAIN_CLASSES + targets[ok],
-                        minlength=n * NUM_TRAIN_CLASSES).reshape(n, NUM_TRAIN_CLASSES)
-    out_targets = np.where(votes.sum(axis=1) > 0, votes.argmax(axis=1), IGNORE_INDEX)
-    z = uniq % dims[2]
-    y = (uniq // dims[2]) % dims[1]
-    x = uniq // (dims[2] * dims[1])
-    coords = np.stack([np.zeros(n, np.int64), x + lo[0], y + lo[1], z + lo[2]], axis=1)
-    return coords, out_feats.astype(np.float32), out_targets.astype(np.int64), inverse.reshape(-1)
-
-
-def _scene_points(sample: SceneSample, origin: np.ndarray):
-    """(points, feats, targets) to re-voxelise: the kept points, else 2x2x2 sub-points per voxel."""
-    if sample.points is not None:
-        return sample.points
-    vs = sample.voxels.voxel_size
-    centres = (sample.voxels.coords[:, 1:].astype(np.float64) + 0.5) * vs + origin
-    sub = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)]) * (vs / 4)
-    pts = (centres[:, None, :] + sub[None]).reshape(-1, 3)
-    rep = (lambda a: np.repeat(a, len(sub), axis=0))  # noqa: E731
-    return pts, rep(sample.voxels.feats), rep(sample.targets)
-
-
-def augment_sample(sample: SceneSample, views: Views | None, aug: Augment, config: NetworkConfig,
-                   gen: torch.Generator) -> tuple[SceneSample, Views | None]:
-    """``sample`` and its ``views`` under one draw of ``aug`` (see ``Augment``); the inputs are
-    not modified. Draw order (fixed): angle, scale, colour shift, colour drop, colour noise."""
-    if not (aug.geometric or aug.colour):
-        return sample, views
-    origin = np.asarray(config.sp_block.origin, np.float64)
-    coords, feats, targets = sample.voxels.coords, sample.voxels.feats, sample.targets
-    point_to_voxel, points = sample.voxels.point_to_voxel, sample.points
-    if aug.geometric:
-        angle = float(_uniform(gen)[0]) * 2 * np.pi if aug.rotate else 0.0
-        s = 1.0 + (2 * float(_uniform(gen)[0]) - 1) * aug.scale if aug.scale > 0 else 1.0
-        c, sn = np.cos(angle), np.sin(angle)
-        R = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-        vs = sample.voxels.voxel_size
-        centre = ((sample.voxels.coords[:, 1:].astype(np.float64) + 0.5) * vs + origin).mean(axis=0)
-        centre[2] = 0.0
-        pts, pfeats, ptargets = _scene_points(sample, origin)
-        pts = s * (np.asarray(pts, np.float64) - centre) @ R.T + centre
-        pfeats = np.asarray(pfeats, np.float64)
-        if pfeats.shape[1] >= 6:
-            pfeats = pfeats.copy()
-            pfeats[:, 3:6] = pfeats[:, 3:6] @ R.T
-        coords, feats, targets, inverse = _revoxelize(pts, pfeats, np.asarray(ptargets, np.int64),
-                                                      vs, origin)
-        # kept points stay the scene's surface (SurfacePoints); sub-points of voxels do not
-        point_to_voxel, points = ((inverse, (pts, pfeats, ptargets)) if sample.points is not None
-                                  else (np.arange(len(coords)), None))
-        if views is not None:
-            Rt = torch.as_tensor(R, dtype=views.poses.dtype)
-            ct = torch.as_tensor(centre, dtype=views.poses.dtype)
-            poses = views.poses.clone()
-            poses[:, :3, :3] = Rt @ views.poses[:, :3, :3]
-            poses[:, :3, 3] = s * (views.poses[:, :3, 3] - ct) @ Rt.T + ct
-            depth = None if views.depth is None else views.depth * s
-            views = Views(views.images, views.labels, poses, views.intrinsics, depth, views.batch)
-    if aug.colour:
-        feats = feats.copy()
-        rgb = feats[:, :3].astype(np.float64)
-        if aug.color_shift > 0:
-            rgb = rgb + (2 * _uniform(gen, 3) - 1) * aug.color_shift
-        if aug.color_drop > 0 and float(_uniform(gen)[0]) < aug.color_drop:
-            rgb = np.broadcast_to(rgb.mean(axis=0), rgb.shape).copy()
-        if aug.color_noise > 0:
-            rgb = rgb + aug.color_noise * torch.randn(rgb.shape, generator=gen,
-                                                      dtype=torch.float64).numpy()
-        feats[:, :3] = np.clip(rgb, -0.5, 0.5).astype(np.float32)
-    vox = VoxelInput(coords, feats, point_to_voxel, sample.voxels.voxel_size, sample.voxels.origin)
-    return SceneSample(sample.name, vox, targets, sample.keyframes, points=points), views
-
-
 def training_views(model: SemanticReconNet, sample: SceneSample, params: "TrainParams",
                    gen: torch.Generator) -> Views | None:
     """A training iteration's views of ``sample``: ``num_views`` random keyframes, or a uniform
@@ -412,44 +234,45 @@ def class_weights(samples: Sequence[SceneSample], power: float) -> torch.Tensor 
     return torch.as_tensor(w / max((w * f).sum(), 1e-12), dtype=torch.float32)
 
 
-def plot_metrics(table, path: str) -> None:
-    """Training / validation loss and mIoU per epoch as a PNG (matplotlib, Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_loss, ax_iou) = plt.subplots(1, 2, figsize=(9, 3.5))
-    ep = table["epoch"]
-    ax_loss.plot(ep, table["train_loss"], "o-", label="train")
-    ax_loss.set(xlabel="epoch", ylabel="cross entropy", title="loss")
-    ax_iou.plot(ep, table["train_miou"], "o-", label="train (running, train mode)")
-    if table["val_miou"].notna().any():
-        ax_iou.plot(ep, table["val_miou"], "o-", label="val (eval mode)")
-    ax_iou.set(xlabel="epoch", ylabel="voxel mIoU", title="mIoU", ylim=(0, 1))
-    for ax in (ax_loss, ax_iou):
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = f"{path}.partial-{os.getpid()}.png"
-    fig.savefig(tmp, dpi=80)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
-def _write_metrics(rows: list, out_dir: str):
-    import pandas as pd
-
-    table = pd.DataFrame(rows, columns=list(METRIC_COLUMNS))
-    tmp = os.path.join(out_dir, f"{METRICS_FILE}.partial-{os.getpid()}")
-    table.to_csv(tmp, index=False)
-    os.replace(tmp, os.path.join(out_dir, METRICS_FILE))
-    plot_metrics(table, os.path.join(out_dir, PLOT_FILE))
-    return table
-
-
 # -- the loop -------------------------------------------------------------------------------------
 IterationCallback = Callable[[int, int, float], None]  # (epoch, iteration in epoch, loss)
+
+
+def _train_batch(model: SemanticReconNet, optimizer, batch: list, params: TrainParams,
+                 config: NetworkConfig, gen: torch.Generator, weight, lr: float,
+                 progress: Progress) -> float:
+    """One SGD step on ``batch`` (views drawn, then augmented); the loss, also added to
+    ``progress`` with the batch's confusion. A NaN loss (every target ignored) takes no step."""
+    views = [training_views(model, s, params, gen) for s in batch]
+    if params.augment.geometric or params.augment.colour:
+        batch, views = map(list, zip(*[augment_sample(s, v, params.augment, config, gen)
+                                       for s, v in zip(batch, views)]))
+    x, targets, v = collate(batch, views)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    logits = model(x, v, surface=surface_of(batch, model)).feats
+    loss = F.cross_entropy(logits, targets, weight=weight, ignore_index=IGNORE_INDEX)
+    optimizer.zero_grad(set_to_none=True)
+    value = loss.item()
+    if np.isfinite(value):  # NaN when every target of the batch is ignored
+        loss.backward()
+        optimizer.step()
+        progress.loss_sum += value
+        progress.loss_count += 1
+    progress.confusion += voxel_confusion(logits.detach().argmax(1).numpy(), targets.numpy())
+    return value
+
+
+def _epoch_row(model: SemanticReconNet, val_scenes: Sequence[SceneSample], params: TrainParams,
+               progress: Progress, seconds: float) -> dict:
+    """The metrics table's row of the epoch ``progress`` has just finished."""
+    val_miou, val_macc = _score(evaluate(model, val_scenes, params.num_views)) \
+        if val_scenes else (float("nan"), float("nan"))
+    train_miou, train_macc = _score(progress.confusion)
+    return {"epoch": progress.epoch + 1, "iterations": len(progress.order),
+            "train_loss": progress.loss_sum / max(progress.loss_count, 1),
+            "train_miou": train_miou, "train_macc": train_macc,
+            "val_miou": val_miou, "val_macc": val_macc, "seconds": round(seconds, 3)}
 
 
 def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
@@ -474,6 +297,8 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
                                     weight_decay=params.weight_decay)
         gen = torch.Generator().manual_seed(params.seed)
         identity = _identity(config, params, train_scenes, val_scenes)
+        save = (lambda p: atomic_save(  # noqa: E731
+            training_state(model, optimizer, gen, p, VERSION, identity), state_path))
         progress, resumed_from = Progress(), None
         if resume and os.path.exists(state_path):
             progress = load_training_state(state_path, VERSION, identity, model, optimizer, gen)
@@ -491,26 +316,10 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
                        disable=not params.progress, mininterval=1.0)
             while progress.step < len(progress.order):
                 batch = [train_scenes[i] for i in progress.order[progress.step]]
-                views = [training_views(model, s, params, gen) for s in batch]
-                if params.augment.geometric or params.augment.colour:
-                    batch, views = map(list, zip(*[augment_sample(s, v, params.augment, config, gen)
-                                                   for s, v in zip(batch, views)]))
-                x, targets, v = collate(batch, views)
                 lr = params.lr_at(progress.epoch * len(progress.order) + progress.step,
                                   params.epochs * len(progress.order))
-                for group in optimizer.param_groups:
-                    group["lr"] = lr
-                logits = model(x, v, surface=surface_of(batch, model)).feats
-                loss = F.cross_entropy(logits, targets, weight=weight, ignore_index=IGNORE_INDEX)
-                optimizer.zero_grad(set_to_none=True)
-                value = loss.item()
-                if np.isfinite(value):  # NaN when every target of the batch is ignored
-                    loss.backward()
-                    optimizer.step()
-                    progress.loss_sum += value
-                    progress.loss_count += 1
-                progress.confusion += voxel_confusion(logits.detach().argmax(1).numpy(),
-                                                      targets.numpy())
+                value = _train_batch(model, optimizer, batch, params, config, gen, weight, lr,
+                                     progress)
                 progress.step += 1
                 bar.update(1)
                 bar.set_postfix(loss=f"{value:.3f}")
@@ -518,23 +327,16 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
                 if (params.checkpoint_every and not epoch_done
                         and progress.step % params.checkpoint_every == 0):
                     progress.seconds = time.perf_counter() - t0
-                    atomic_save(training_state(model, optimizer, gen, progress, VERSION, identity), state_path)
+                    save(progress)
                 if on_iteration is not None:
                     on_iteration(progress.epoch, progress.step, value)
             bar.close()
-            val_miou, val_macc = _score(evaluate(model, val_scenes, params.num_views)) \
-                if val_scenes else (float("nan"), float("nan"))
-            train_miou, train_macc = _score(progress.confusion)
-            progress.rows.append({
-                "epoch": progress.epoch + 1, "iterations": len(progress.order),
-                "train_loss": progress.loss_sum / max(progress.loss_count, 1),
-                "train_miou": train_miou, "train_macc": train_macc,
-                "val_miou": val_miou, "val_macc": val_macc,
-                "seconds": round(time.perf_counter() - t0, 3)})
+            progress.rows.append(_epoch_row(model, val_scenes, params, progress,
+                                            time.perf_counter() - t0))
             progress = Progress(epoch=progress.epoch + 1, rows=progress.rows)
-            atomic_save(training_state(model, optimizer, gen, progress, VERSION, identity), state_path)
-            _write_metrics(progress.rows, out_dir)
-        table = _write_metrics(progress.rows, out_dir)
+            save(progress)
+            write_metrics(progress.rows, out_dir)
+        table = write_metrics(progress.rows, out_dir)
     finally:
         torch.use_deterministic_algorithms(deterministic)
     model.eval()
