@@ -36,7 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from flows.config import ROOT, compose  # noqa: E402
 from flows.reconstruct import reconstruct  # noqa: E402
-from flows.steps import read_camera  # noqa: E402
+from flows.artifacts import read_camera  # noqa: E402
 from flows.store import ArtifactStore  # noqa: E402
 from flows.train import scene_config  # noqa: E402
 from tasks.segmentation import label_fusion  # noqa: E402

@@ -1,6 +1,6 @@
 """Profile of the frames step on the synthetic room (the demo's first step): where its time goes.
 
-Runs ``flows.steps.compute_frames`` on ``dataset=synthetic`` (150 frames at 640x480 by default)
+Runs ``flows.geometry_steps.compute_frames`` on ``dataset=synthetic`` (150 frames at 640x480 by default)
 into a throw-away store twice:
 
 1. under cProfile, serially (the read-ahead and rendering threads and the renderer's shading
@@ -58,7 +58,8 @@ class _Inline:
 
 
 def _run_step(cfg, scene: str, prof: cProfile.Profile | None):
-    from flows.steps import SceneContext, compute_frames
+    from flows.geometry_steps import compute_frames
+    from flows.steps import SceneContext
     from flows.store import ArtifactStore
 
     with tempfile.TemporaryDirectory(prefix="frames_profile_") as root:
@@ -121,7 +122,7 @@ def main() -> None:
         return sum(v[3] for k, v in st.stats.items() for path, name in alts
                    if k[2] == name and k[0].replace(os.sep, "/").endswith(path))  # fmt: skip
 
-    total = cum([("flows/steps.py", "compute_frames")])
+    total = cum([("flows/geometry_steps.py", "compute_frames")])
     print(f"frames step: {args.frames} frames at {args.width}x{args.height}, seed {args.seed}; {os.cpu_count()} cores, "
           f"load average {load0:.1f} / {load1:.1f} / {load2:.1f} (before run 1 / before run 2 / after)")  # fmt: skip
     print(f"as the flow runs it: wall {wall:.2f} s, CPU (user+sys) {cpu:.2f} s, digest {digest}")

@@ -7,7 +7,7 @@ Zarr store under ``artifacts/bench/`` (the renderer costs ~0.3 s of CPU per fram
 time, so it is not part of the timed run); every pass then streams them from Zarr one frame at a
 time, as the cached flow does: no pass holds the sequence in memory.
 
-Passes, on the same frames (``--passes``), each the code of ``flows.steps.compute_poses`` /
+Passes, on the same frames (``--passes``), each the code of ``flows.geometry_steps.compute_poses`` /
 ``compute_tsdf`` for that ``runner.live_mapping`` value: ``tasks.tracking.icp_tracker.track_icp`` (default
 settings, one numba thread) reads the frames through its reader thread (``tasks.geometry.frames.prefetch``,
 ``--prefetch`` frames ahead) and hands each tracked frame to ``tasks.mapping.live_fusion.LiveFusion``:

@@ -69,8 +69,7 @@ def time_mask_steps(cfg, res) -> dict[str, float]:
     from the stored segmentations (the masks step times them together)."""
     from omegaconf import OmegaConf
 
-    from flows.semantic_steps import read_segmentation
-    from flows.steps import read_camera
+    from flows.artifacts import read_camera, read_segmentation
     from flows.store import ArtifactStore
     from tasks.segmentation import geometric_segmentation as geoseg
     from tasks.segmentation import segmenters, semantic_map
@@ -178,7 +177,7 @@ def main() -> None:
 
 
 def fr_size(cfg, res) -> str:
-    from flows.steps import read_camera
+    from flows.artifacts import read_camera
     from flows.store import ArtifactStore
 
     cam = read_camera(ArtifactStore(cfg.paths.store).open(res.outcomes["frames"].ref))

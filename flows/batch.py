@@ -226,7 +226,7 @@ def worker_logging() -> None:
     reach the driver. A Dask worker forwards them as Dask events; a process-pool child (which
     inherits the driver's stderr) writes them there. The driver's own process is left alone."""
     global _worker_logging_done
-    from flows.steps import in_worker_process
+    from flows.progress import in_worker_process
 
     with _worker_logging_lock:
         if _worker_logging_done or not in_worker_process():

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import zarr
 
+from flows.artifacts import read_segmentation
 from flows.store import ArtifactRef, ArtifactStore
 
 
@@ -47,8 +48,6 @@ class RunCatalog:
 
     def keyframe_masks(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(colour (H, W, 3) uint8, raw R_rgb labels, consistent labels) of the k-th keyframe (NYU40 ids)."""
-        from flows.semantic_steps import read_segmentation
-
         sg, ms = self.open("segment"), self.open("masks")
         frame = int(sg["keyframes"][k])
         return self.open("frames")["color"][frame], read_segmentation(sg, k).label_map(), ms["labels"][k]

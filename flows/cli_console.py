@@ -38,40 +38,29 @@ def first_line(cfg: DictConfig, output_dir: str) -> str:
             f"{net}, orchestrator={cfg.runner.orchestrator} -> {output_dir}")  # fmt: skip
 
 
-def planned_steps(cfg: DictConfig) -> int:
-    """The steps this config plans at most: 4 geometry steps, the semantic ones unless
-    segmenter=none, the network's with a checkpoint (a scene without labels may run fewer: the
-    run's "not run:" lines say which)."""
-    from flows.semantic_steps import SEMANTIC_STEPS
-    from flows.steps import GEOMETRY_STEPS
-
-    n = len(GEOMETRY_STEPS)
-    if str(cfg.segmenter.backend) != "none":
-        n += len(SEMANTIC_STEPS)
-        if OmegaConf.select(cfg, "network.checkpoint") is not None:
-            from flows.network_steps import network_steps
-
-            try:
-                n += len(network_steps(cfg))
-            except (OSError, ValueError, KeyError):
-                pass  # the run itself names the checkpoint's problem
-    return n
-
-
 class StepCounter(logging.Filter):
     """Prefixes the step lines of ``flows.steps.run_step`` ("[room0000] poses computed in 2.6 s")
-    with "[k/n]"; other records pass unchanged."""
-
-    def __init__(self, total: int):
-        super().__init__()
-        self.total, self.done = total, 0
+    with "[k/n]": the step's place among the n that ``flows.pipeline.plan`` runs for this config
+    and scene (made again once the frames are read: a scene without 2D labels runs fewer), which
+    ``reconstruct`` puts on the record. Other records pass unchanged; so does a record that an
+    earlier counter already numbered (a batch's driver and its worker threads share one logger)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        msg = str(record.msg)
-        if msg.startswith("[%s] %-6s ") and (" computed in " in msg or " cached " in msg):
-            self.done += 1
-            record.msg = f"[{self.done}/{max(self.total, self.done)}] " + msg
+        position = getattr(record, "semrecon_position", None)
+        if position is not None and not getattr(record, "semrecon_counted", False):
+            record.msg = f"[{position[0]}/{position[1]}] {record.msg}"
+            record.semrecon_counted = True
         return True
+
+
+def count_steps(logger: logging.Logger = log) -> StepCounter:
+    """The step counter on ``logger`` (added once)."""
+    for f in logger.filters:
+        if isinstance(f, StepCounter):
+            return f
+    counter = StepCounter()
+    logger.addFilter(counter)
+    return counter
 
 
 def log_file(output_dir: str) -> str:
@@ -145,8 +134,7 @@ def report_failure(exc: BaseException, cfg: DictConfig, output_dir: str) -> list
 def run_with_console(cfg: DictConfig, output_dir: str, run: Any) -> Any:
     """``run(cfg, output_dir)`` with the console of this module (after ``first_line``): the step
     counter, Prefect's records in the log file, and a failure reported in 2 lines, exit status 1."""
-    counter = StepCounter(planned_steps(cfg))
-    log.addFilter(counter)
+    counter = count_steps()
     try:
         if cfg.runner.orchestrator == "prefect":
             prefect_logs_to_file(log_file(output_dir))

@@ -39,8 +39,9 @@ import torch
 import zarr
 from omegaconf import DictConfig, OmegaConf
 
-from flows.semantic_steps import read_segmentation, score_vertex_labels
-from flows.steps import SceneContext, Step, read_camera
+from flows.artifacts import read_camera, read_segmentation
+from flows.semantic_steps import score_vertex_labels
+from flows.steps import SceneContext
 from flows.store import ArtifactWriter
 from tasks.segmentation import label_fusion
 from tasks.metrics import semantic as semantic_metrics
@@ -264,56 +265,26 @@ def compute_net_score(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Ar
     w.attrs["metrics"] = metrics
 
 
-# -- the step table --------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class NetworkStep(Step):
-    """A step whose config keys may name single values (``network.masks``), not only subtrees."""
-
-    def config(self, cfg: DictConfig) -> dict:
-        out = {}
-        for k in self.config_keys:
-            v = OmegaConf.select(cfg, k, throw_on_missing=True)
-            out[k] = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
-        return out
-
-
-def _config_version(cfg: DictConfig) -> str:
+# -- what the step graph (flows.pipeline) asks of the checkpoint ----------------------------------
+def config_version(cfg: DictConfig) -> str:
+    """The version of the steps that read the network's configuration only (a retrained checkpoint
+    reuses them)."""
     return f"{VERSION}.cfg-{checkpoint_info(cfg).config_digest}"
 
 
-def _weights_version(cfg: DictConfig) -> str:
+def weights_version(cfg: DictConfig) -> str:
+    """The version of the steps that read the weights."""
     return f"{VERSION}.w-{checkpoint_info(cfg).digest}"
 
 
-_SCENE = ("frames", "poses", "tsdf")
-NET_INPUTS = NetworkStep("net_inputs", _config_version, ("network.masks", "network.num_views"),
-                         (*_SCENE, "segment", "masks"), compute_net_inputs)  # fmt: skip
-PYRAMID = NetworkStep("pyramid", _weights_version, (), ("net_inputs",), compute_pyramid)
-PROJECTION = NetworkStep("projection", _config_version, (), ("net_inputs", "pyramid"), compute_projection)
-DOT = NetworkStep("dot", _weights_version, (), ("net_inputs", "projection"), compute_dot)
-DECODE = NetworkStep("decode", _weights_version, (), ("net_inputs", "dot"), compute_decode)
-DECODE_3D = NetworkStep("decode", _weights_version, (), ("net_inputs",), compute_decode)
-NET_SCORE = NetworkStep("net_score", lambda cfg: f"{VERSION}.{label_fusion.VERSION}.{semantic_metrics.VERSION}",
-                        ("network.transfer_distance_m",), (*_SCENE, "score", "decode"), compute_net_score)  # fmt: skip
-NETWORK_STEP_NAMES = ("net_inputs", "pyramid", "projection", "dot", "decode", "net_score")
+def score_version(cfg: DictConfig) -> str:
+    return f"{VERSION}.{label_fusion.VERSION}.{semantic_metrics.VERSION}"
 
 
-def network_steps(cfg: DictConfig) -> tuple[NetworkStep, ...]:
-    """The network steps this config runs, in order: none when ``network.checkpoint`` is null;
-    without the 2D stages for a checkpoint of the 3D branch alone. Raises (naming the file) when
-    the checkpoint is missing or unusable, so a run fails before computing anything."""
-    if cfg.network.checkpoint is None:
-        return ()
+def uses_2d(cfg: DictConfig) -> bool:
+    """Whether the configured checkpoint's network has the 2D branch (the pyramid, projection and
+    DoT steps, and the decode that reads them). Raises, naming the file, when the checkpoint is
+    missing or unusable, or ``network.masks`` is not a mask source: a run fails before any work."""
     if str(cfg.network.masks) not in MASK_SOURCES:
         raise ValueError(f"network.masks must be one of {MASK_SOURCES}, got {cfg.network.masks!r}")
-    if checkpoint_info(cfg).config.use_2d:
-        return (NET_INPUTS, PYRAMID, PROJECTION, DOT, DECODE, NET_SCORE)
-    return (NET_INPUTS, DECODE_3D, NET_SCORE)
-
-
-def network_step(name: str, cfg: DictConfig) -> NetworkStep:
-    """The network step called ``name`` for this config (``decode`` differs for a 3D-only net)."""
-    for step in network_steps(cfg):
-        if step.name == name:
-            return step
-    raise KeyError(f"no network step {name!r} for this config (network.checkpoint={cfg.network.checkpoint})")
+    return checkpoint_info(cfg).config.use_2d

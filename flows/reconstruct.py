@@ -1,4 +1,4 @@
-"""The ``reconstruct_scene`` Prefect flow: frames -> poses -> tsdf -> score, then the run's outputs.
+"""The ``reconstruct_scene`` Prefect flow: the steps of ``flows.pipeline``'s plan, then the run's outputs.
 
 Tasks pass ``ArtifactRef`` (uri + digest), never arrays. Prefect's own result cache is off: its
 default key holds the run id (no reuse across runs) and would not know when an artifact was
@@ -17,15 +17,11 @@ from typing import Any, Callable
 from omegaconf import DictConfig, OmegaConf
 
 from flows import config as _config  # noqa: F401  (registers the resolvers)
-from flows import datasets, outputs
-from flows.semantic_steps import SEMANTIC_STEPS
-from flows.steps import GEOMETRY_STEPS, SceneContext, StepOutcome, run_step
+from flows import datasets, outputs, pipeline
+from flows.steps import SceneContext, StepOutcome, run_step
 from flows.store import ArtifactRef, ArtifactStore
-from tasks.segmentation import segmenters
 
 log = logging.getLogger("semrecon")
-
-STEPS = {s.name: s for s in (*GEOMETRY_STEPS, *SEMANTIC_STEPS)}
 
 StepRunner = Callable[[str, SceneContext, dict[str, ArtifactRef]], StepOutcome]
 
@@ -37,30 +33,15 @@ class RunResult:
     outcomes: dict[str, StepOutcome] = field(default_factory=dict)
 
 
-def _network_steps(cfg: DictConfig) -> tuple:
-    """The network's steps for this config (none without a checkpoint); torch is imported only then."""
-    if OmegaConf.select(cfg, "network.checkpoint") is None:
-        return ()
-    from flows import network_steps
-
-    return network_steps.network_steps(cfg)
-
-
-def _step(step_name: str, cfg: DictConfig):
-    """The step of that name; the network's depend on the checkpoint (no 2D stages for a 3D-only net)."""
-    if step_name in STEPS:
-        return STEPS[step_name]
-    from flows import network_steps
-
-    return network_steps.network_step(step_name, cfg)
-
-
 def _direct(step_name: str, ctx: SceneContext, upstream: dict[str, ArtifactRef]) -> StepOutcome:
-    return run_step(_step(step_name, ctx.cfg), ctx, upstream)
+    return run_step(pipeline.step_named(step_name, ctx.cfg), ctx, upstream)
 
 
 def reconstruct(cfg: DictConfig, output_dir: str, step_runner: StepRunner = _direct) -> RunResult:
-    """Run (or reuse) every step of one scene and write its outputs to ``output_dir``."""
+    """Run (or reuse) the steps ``flows.pipeline.plan`` gives for this config and scene, in its
+    order, and write the run's outputs to ``output_dir``. The plan is made from the config first
+    (a bad checkpoint fails here, before any work), then again from the frames once the frames
+    step has them (the semantic steps need 2D labels, the scores a ground-truth mesh)."""
     t0 = time.perf_counter()
     ctx = SceneContext(
         store=ArtifactStore(cfg.paths.store),
@@ -69,54 +50,21 @@ def reconstruct(cfg: DictConfig, output_dir: str, step_runner: StepRunner = _dir
         cfg=cfg,
         progress=bool(cfg.runner.progress),
     )
-    net_steps = _network_steps(cfg)  # a missing checkpoint fails here, before any work
+    planned = pipeline.plan(cfg)
     outcomes: dict[str, StepOutcome] = {}
     refs: dict[str, ArtifactRef] = {}
-    for step in GEOMETRY_STEPS:
+    while len(outcomes) < len(planned.steps):
+        step = planned.steps[len(outcomes)]
+        ctx.position = (len(outcomes) + 1, len(planned.steps))
         outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
         outcomes[step.name], refs[step.name] = outcome, outcome.ref
-    ctx.pending.clear()  # a live TSDF volume that the tsdf step did not need (it was cached)
-    frames = ctx.store.open(refs["frames"])
-    skipped: dict[str, str] = {}  # step (or group) -> why it did not run, one console line each
-    semantic_reason = semantic_skip_reason(cfg, bool(frames.attrs["has_labels"]), ctx)
-    if semantic_reason is None:
-        for step in SEMANTIC_STEPS:
-            if step.name == "mask_score" and not frames.attrs["has_labels"]:
-                skipped[step.name] = ("the frames have no 2D labels to score the masks against; their cross-view "
-                                      "agreement (mask_agreement_*) needs none")  # fmt: skip
-                continue
-            outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
-            outcomes[step.name], refs[step.name] = outcome, outcome.ref
-    else:
-        skipped["segment, masks, labels, mask_agreement"] = semantic_reason
-    if not net_steps:
-        skipped["network"] = "network.checkpoint=null"
-    elif str(cfg.network.masks) == "oracle" and not frames.attrs["has_labels"]:
-        skipped["network"] = f"network.masks=oracle reads the frames' 2D labels and {ctx.dataset}/{ctx.scene} has none"
-    elif "masks" not in refs:
-        skipped["network"] = f"it reads the semantic steps' masks, which did not run ({semantic_reason})"
-    else:
-        for step in net_steps:
-            if step.name == "net_score" and "gt_vertex_labels" not in frames:
-                skipped[step.name] = f"{ctx.dataset}/{ctx.scene} has no labelled ground-truth mesh to score the network's labels on"
-                continue
-            outcome = step_runner(step.name, ctx, {u: refs[u] for u in step.upstream})
-            outcomes[step.name], refs[step.name] = outcome, outcome.ref
-    metrics = outputs.write_run_outputs(ctx, refs, outcomes, output_dir, started=t0, skipped=skipped)
+        pipeline.hand_over_done(ctx, step)
+        if step.name == "frames":  # what the frames hold decides the rest (a plan keeps its order)
+            planned = pipeline.plan(cfg, ctx.store.open(outcome.ref))
+            assert planned.names[0] == "frames", planned.names
+    ctx.pending.clear()
+    metrics = outputs.write_run_outputs(ctx, refs, outcomes, output_dir, started=t0, skipped=planned.skipped)
     return RunResult(output_dir, metrics, outcomes)
-
-
-def semantic_skip_reason(cfg: DictConfig, has_labels: bool, ctx: SceneContext) -> str | None:
-    """Why the 2D semantic steps do not run for this config and scene (None: they run). The
-    ``oracle`` and ``simulated`` segmenters are built from the frames' 2D labels, which real RGB-D
-    sequences do not have; the ``model`` segmenter needs none."""
-    backend = str(cfg.segmenter.backend)
-    if backend == "none":
-        return "segmenter=none"
-    if backend in segmenters.NEEDS_GROUND_TRUTH and not has_labels:
-        return (f"segmenter={backend} is built from 2D labels and {ctx.dataset}/{ctx.scene} has none; "
-                "use segmenter=model segmenter.path=<a YOLO-seg .onnx>")
-    return None
 
 
 def _prefect_runner() -> StepRunner:
@@ -125,7 +73,7 @@ def _prefect_runner() -> StepRunner:
 
     @task(cache_policy=NO_CACHE, persist_result=False, log_prints=False)
     def step(step_name: str, ctx: SceneContext, upstream: dict[str, ArtifactRef]) -> StepOutcome:
-        return run_step(_step(step_name, ctx.cfg), ctx, upstream)
+        return _direct(step_name, ctx, upstream)
 
     def runner(step_name: str, ctx: SceneContext, upstream: dict[str, ArtifactRef]) -> StepOutcome:
         return step.with_options(name=step_name, task_run_name=f"{ctx.scene}/{step_name}")(step_name, ctx, upstream)

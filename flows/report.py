@@ -18,6 +18,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from flows.artifacts import read_segmentation
 from tasks.segmentation.labels import colorize
 
 HEADLINE = ("ate_rmse_m", "recon_accuracy_m", "recon_completeness_m", "recon_fscore", "mask_miou_raw", "mask_miou_consistent",
@@ -150,8 +151,6 @@ def scalar_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
 
 def mask_thumbnails(frames, segment, masks, count: int = 3) -> list[np.ndarray]:
     """Per shown keyframe, colour | raw masks (R_rgb) | consistent masks, side by side (NYU40 palette)."""
-    from flows.semantic_steps import read_segmentation
-
     keys = segment["keyframes"][:]
     picks = np.unique(np.linspace(0, len(keys) - 1, min(count, len(keys))).round().astype(int)) if len(keys) else []
     return [np.hstack([frames["color"][keys[k]], colorize(read_segmentation(segment, k).label_map()), colorize(masks["labels"][k])])

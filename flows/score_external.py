@@ -25,7 +25,9 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from flows import datasets
-from flows.steps import GEOMETRY_STEPS, SceneContext, read_camera, run_step
+from flows.artifacts import read_camera
+from flows.pipeline import step_named
+from flows.steps import SceneContext, run_step
 from flows.store import ArtifactStore
 from tasks.metrics import scoring as scoring_task
 from tasks.io.trajectory import read_trajectory
@@ -97,7 +99,7 @@ def score_external(cfg: DictConfig, output_dir: str) -> dict:
     if cfg.get("gt_mesh") and not cfg.mesh:
         raise ValueError(f"gt_mesh={cfg.gt_mesh}: give mesh=<the reconstruction to score against it>")
     ctx = SceneContext(ArtifactStore(cfg.paths.store), str(cfg.dataset.name), datasets.scene_id(cfg.dataset), cfg, bool(cfg.runner.progress))
-    fr = ctx.store.open(run_step(GEOMETRY_STEPS[0], ctx, {}).ref)
+    fr = ctx.store.open(run_step(step_named("frames", cfg), ctx, {}).ref)
     stamps, gt = fr["timestamps"][:], fr["gt_poses"][:]
     if cfg.trajectory:
         file_stamps, file_poses = read_trajectory(cfg.trajectory)

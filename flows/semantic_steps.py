@@ -5,7 +5,8 @@ dataset's labels, where it has them), ``labels`` (label fusion onto the TSDF mes
 and ``simulated`` segmenters are built from the frames' 2D labels; the ``model`` one needs none.
 
 Per-keyframe detection tables (K_i + 1 classes and scores) are stored flat with offsets, so the
-artifact stays a handful of Zarr arrays.
+artifact stays a handful of Zarr arrays (``flows.artifacts.read_segmentation`` reads one back).
+Which of these steps run, and why not, is declared in ``flows.pipeline``.
 """
 
 from __future__ import annotations
@@ -16,10 +17,11 @@ import numpy as np
 import zarr
 from omegaconf import OmegaConf
 
-from flows.steps import SceneContext, Step, read_camera
+from flows.artifacts import read_camera, read_segmentation
+from flows.steps import SceneContext
 from flows.store import ArtifactWriter
 from tasks.segmentation import geometric_segmentation as geoseg
-from tasks.segmentation import label_fusion, segmenter_sim, segmenters, semantic_map, semantic_objects
+from tasks.segmentation import label_fusion, segmenters, semantic_map
 from tasks.metrics import mask_agreement, masks as mask_metrics
 from tasks.segmentation.semantic_objects import PropagationParams
 from tasks.geometry.sequence import Frame
@@ -55,11 +57,6 @@ def compute_segment(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Arti
     w.put("classes", np.concatenate(classes).astype(np.uint16) if classes else np.zeros(0, np.uint16))
     w.put("scores", np.concatenate(scores).astype(np.float32) if scores else np.zeros(0, np.float32))
     w.put("offsets", np.asarray(offsets, np.int64))
-
-
-def read_segmentation(g: zarr.Group, k: int) -> segmenters.SegmentationResult:
-    a, b = g["offsets"][k], g["offsets"][k + 1]
-    return segmenters.SegmentationResult(g["instance_map"][k], g["classes"][a:b], g["scores"][a:b], g["probability_map"][k])
 
 
 def compute_masks(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
@@ -184,17 +181,3 @@ def compute_labels(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artif
             ap = mask_metrics.instance_ap([(fr["gt_vertex_labels"][:], fr["gt_vertex_instances"][:], preds)])
             metrics.update(mask_metrics.ap_metrics(ap, "labelfusion_"))
     w.attrs["metrics"] = metrics
-
-
-SEMANTIC_STEPS = (
-    Step("segment", lambda cfg: f"{segmenters.VERSION}.{segmenter_sim.VERSION}"  # + the model's weights digest
-         + segmenters.backend_version(OmegaConf.to_container(cfg.segmenter, resolve=True)),
-         ("segmenter",), ("frames", "poses"), compute_segment),  # fmt: skip
-    Step("masks", f"{semantic_map.VERSION}.{semantic_objects.VERSION}.{geoseg.VERSION}", ("masks",),
-         ("frames", "poses", "segment"), compute_masks),  # fmt: skip
-    Step("mask_score", mask_metrics.VERSION, (), ("frames", "segment", "masks"), compute_mask_score),
-    Step("labels", f"{label_fusion.VERSION}.{mask_metrics.VERSION}", ("fusion",),
-         ("frames", "poses", "tsdf", "score", "masks"), compute_labels),  # fmt: skip
-    Step("mask_agreement", f"{mask_agreement.VERSION}.{label_fusion.VERSION}", ("fusion",),
-         ("frames", "poses", "tsdf", "segment", "masks", "labels"), compute_mask_agreement),  # fmt: skip
-)

@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from flows import config as _config  # noqa: F401  (registers the resolvers)
 from flows import datasets
 from flows.reconstruct import reconstruct
-from flows.steps import read_camera
+from flows.artifacts import read_camera
 from flows.store import ArtifactStore
 from tasks.nn.network_config import NetworkConfig, network_config
 from tasks.nn.scene_inputs import point_targets, voxel_targets, voxelize_points

@@ -41,7 +41,8 @@ def test_the_tsdf_fused_while_tracking_is_the_tsdf_fused_after_it(tmp_path, mode
 
 
 def test_auto_fuses_short_sequences_in_a_thread_and_long_ones_in_a_child(tmp_path):
-    from flows.steps import SceneContext, live_mapping_mode
+    from flows.geometry_steps import live_mapping_mode
+    from flows.steps import SceneContext
     from tasks.tracking.icp_tracker import ICPParams
 
     ctx = SceneContext(None, "synthetic", "x", compose([*SMALL, "runner.live_mapping=auto"]), progress=False)
@@ -62,7 +63,8 @@ def test_with_loop_closure_the_tsdf_is_fused_after_tracking(tmp_path):
 
 def test_a_live_volume_is_not_used_for_other_tsdf_settings_or_poses(tmp_path):
     """The tsdf step takes the live volume only if it is the fusion of its own inputs."""
-    from flows.steps import SceneContext, compute_tsdf
+    from flows.geometry_steps import compute_tsdf
+    from flows.steps import SceneContext
     from flows.store import ArtifactStore
 
     m = run(tmp_path, "a", "runner.live_mapping=thread")

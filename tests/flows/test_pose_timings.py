@@ -2,10 +2,11 @@
 (``compile_seconds``), so ``fps`` is the tracking rate alone (issue 13, item 9)."""
 
 from flows import datasets
-from flows.steps import GEOMETRY_STEPS, SceneContext, run_step
+from flows.pipeline import GEOMETRY
+from flows.steps import SceneContext, run_step
 from flows.store import ArtifactStore
 
-STEPS = {s.name: s for s in GEOMETRY_STEPS}
+STEPS = {s.name: s for s in GEOMETRY.steps}
 
 
 def _pose_timings(cfg):

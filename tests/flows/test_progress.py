@@ -9,7 +9,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from flows.batch import run_batch
-from flows.steps import LogProgress, frame_progress_mode
+from flows.progress import LogProgress, frame_progress_mode
 from tests.flows.test_batch import batch_cfg
 
 TINY = ["dataset.num_frames=6", "runner.progress=true"]

@@ -15,7 +15,8 @@ from zarr.codecs import Crc32cCodec
 from flows import store as store_mod
 from flows.cli import main as cli_main
 from flows.reconstruct import reconstruct
-from flows.steps import GEOMETRY_STEPS, SceneContext, run_step
+from flows.pipeline import GEOMETRY
+from flows.steps import SceneContext, run_step
 from flows.store import ArtifactStore
 from flows.store_integrity import CorruptArtifactError, damaged_chunks, verify_store
 
@@ -164,7 +165,7 @@ def test_an_input_damaged_after_its_check_is_named_and_marked_incomplete(geometr
     ctx = SceneContext(store, "synthetic", "room0000", cfg, progress=False)
 
     with pytest.raises(CorruptArtifactError, match=f"synthetic/room0000/frames/{frames.key} .* is damaged: array 'depth' chunk c/5/0/0") as e:
-        run_step(GEOMETRY_STEPS[2], ctx, {"frames": frames, "poses": poses})  # the tsdf step reads every depth
+        run_step(GEOMETRY.steps[2], ctx, {"frames": frames, "poses": poses})  # the tsdf step reads every depth
     assert "rerun to recompute it" in str(e.value)
     assert store.lookup(frames.dataset, frames.scene, frames.step, frames.key) is None  # no longer trusted
     assert "checksum" in zarr.open_group(frames.uri, mode="r").attrs["damaged"]
