@@ -1,7 +1,7 @@
 """Time and peak memory of one forward pass of SemanticReconNet (2D-3D) vs its 3D branch alone.
 
 Scene: the synthetic room of ``tasks.nn.toy_scene`` (5.5 x 4.5 x 2.8 m, four furniture boxes),
-voxelised at 5 cm (~50k voxels) and 2.5 cm (~200k voxels); 3 or 5 views (ray-cast depth and
+voxelised at 5 cm (~50k voxels), 3.5 cm (~105k) and 2.5 cm (~200k); 3 or 5 views (ray-cast depth and
 labels) at the config's image size (tiny: 48x64, mid / paper: 240x320). The config's voxel size
 is set to the scene's. Networks: presets ``tiny``, ``mid``, ``paper`` (``tasks.nn.network_config``)
 and their ``-3d`` variants (MinkUNet alone), in eval mode under ``torch.no_grad()`` (``--grad``:
@@ -9,8 +9,13 @@ train mode with autograd, what a training step's forward holds).
 
 Each case runs in its own subprocess: build scene and network, one warm-up forward, then timed
 forwards, each on a fresh coordinate manager (so kernel maps are rebuilt, as for a new scene).
-"forward" is the median wall time of 3 (of 1 when the warm-up took over --budget / 6 s), "cpu"
-the median process CPU time (steadier than wall time when the cores are shared);
+"forward" is the median wall time of --repeats (5; 1 when warm-up x 2 x repeats > --budget),
+"cpu" the median process CPU time (steadier than wall time when the cores are shared); "floor"
+the median CPU time of the same forward's sparse-convolution GEMMs alone (``gemm_floor``: per
+convolution and kernel offset, the pair count and channel sizes logged during the warm-up, run
+as ``torch.matmul`` on pre-made inputs; timed right after each timed forward), and "forward /
+floor" the median of cpu / floor over those pairs: what the gathers, scatters, kernel maps, the
+2D pyramid, the projection and the feature-wise layers add on top of the arithmetic;
 "peak" is the highest RSS seen during the first timed forward (sampled every 2 ms from
 /proc/self/statm) and "+fwd" that peak minus the RSS just before it, after ``malloc_trim`` has
 returned the warm-up's freed memory (tracemalloc does not see torch's allocator). A case
@@ -23,6 +28,8 @@ Run from the repository root:
     .venv/bin/python benchmarks/network_forward.py                    # tiny, mid, paper
     .venv/bin/python benchmarks/network_forward.py --configs tiny mid --threads 2 --grad
     .venv/bin/python benchmarks/network_forward.py --configs paper --voxels 0.05 --views 3
+    .venv/bin/python benchmarks/network_forward.py --configs paper --voxels 0.035 --views 5 \
+        --budget 600                                     # issue 14's target case (~105k voxels)
 """
 
 from __future__ import annotations
@@ -82,11 +89,11 @@ class PeakRSS:
         self.peak = max(self.peak, rss_bytes())
 
 
-def run_case(config: str, voxel: float, views: int, three_d: bool, grad: bool,
-             threads: int, budget: float) -> dict:
+def build_case(config: str, voxel: float, views: int, three_d: bool, grad: bool):
+    """(forward, scene): ``forward()`` runs the network on the scene's voxels, each call on a
+    fresh coordinate manager (kernel maps rebuilt, as for a new scene)."""
     import torch
 
-    torch.set_num_threads(threads)
     from tasks.nn.network_config import network_config
     from tasks.nn.sp_block import SemanticReconNet
     from tasks.nn.sparse import SparseTensor
@@ -104,8 +111,21 @@ def run_case(config: str, voxel: float, views: int, three_d: bool, grad: bool,
         with torch.set_grad_enabled(grad):
             return net(x, v).feats
 
+    return forward, scene
+
+
+def run_case(config: str, voxel: float, views: int, three_d: bool, grad: bool,
+             threads: int, budget: float, repeats: int) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from gemm_floor import floor_seconds, record_convs, summary
+
+    forward, scene = build_case(config, voxel, views, three_d, grad)
     t0 = time.perf_counter()
-    forward()
+    with record_convs() as records:  # the warm-up logs the GEMMs' shapes
+        forward()
     warm = time.perf_counter() - t0
     gc.collect()
     libc.malloc_trim(0)  # hand the warm-up's freed memory back, so RSS before = baseline
@@ -115,25 +135,33 @@ def run_case(config: str, voxel: float, views: int, three_d: bool, grad: bool,
         times, cpu = [time.perf_counter() - t0], [time.process_time() - c0]
     assert torch.isfinite(out).all()
     del out
-    repeats = 3 if warm * 6 < budget else 1
-    for _ in range(repeats - 1):
-        t0, c0 = time.perf_counter(), time.process_time()
-        forward()
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+    repeats = repeats if warm * 2 * repeats < budget else 1
+    floors = []
+    for i in range(repeats):  # forward and floor interleaved: both see the same load
+        if i:
+            t0, c0 = time.perf_counter(), time.process_time()
+            forward()
+            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        floors.append(floor_seconds(records))
     return dict(voxels=len(scene.voxels), time=statistics.median(times),
-                cpu=statistics.median(cpu), runs=len(times),
-                peak=mem.peak, delta=mem.peak - mem.before, load=os.getloadavg()[0])
+                cpu=statistics.median(cpu), floor=statistics.median(floors),
+                ratio=statistics.median(c / f for c, f in zip(cpu, floors)), runs=len(times),
+                peak=mem.peak, delta=mem.peak - mem.before, load=os.getloadavg()[0],
+                **summary(records))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", nargs="+", default=["tiny", "mid", "paper"])
-    ap.add_argument("--voxels", type=float, nargs="+", default=[0.05, 0.025],
-                    help="voxel sizes (m): 0.05 ~ 50k voxels, 0.025 ~ 200k")
+    ap.add_argument("--voxels", type=float, nargs="+", default=[0.05, 0.035, 0.025],
+                    help="voxel sizes (m): 0.05 ~ 50k voxels, 0.035 ~ 105k, 0.025 ~ 200k")
     ap.add_argument("--views", type=int, nargs="+", default=[3, 5])
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--budget", type=float, default=60.0, help="seconds per case")
+    ap.add_argument("--budget", type=float, default=60.0,
+                    help="seconds per case: a case predicted past it is skipped, one whose "
+                         "warm-up x 2 x --repeats passes it runs once")
+    ap.add_argument("--repeats", type=int, default=5, help="timed forwards (and floors)")
     ap.add_argument("--grad", action="store_true", help="train mode with autograd")
     ap.add_argument("--case", nargs=4, metavar=("CONFIG", "VOXEL", "VIEWS", "3D"),
                     help=argparse.SUPPRESS)
@@ -141,7 +169,7 @@ def main() -> None:
     if args.case:
         c, vx, nv, three = args.case
         res = run_case(c, float(vx), int(nv), three == "1", args.grad, args.threads,
-                       args.budget)
+                       args.budget, args.repeats)
         print("RESULT " + json.dumps(res))
         return
 
@@ -169,7 +197,7 @@ def main() -> None:
                         continue
                 cmd = [sys.executable, __file__, "--case", config, str(voxel), str(views),
                        "1" if three else "0", "--threads", str(args.threads),
-                       "--budget", str(args.budget)]
+                       "--budget", str(args.budget), "--repeats", str(args.repeats)]
                 if args.grad:
                     cmd.append("--grad")
                 try:
@@ -187,18 +215,21 @@ def main() -> None:
                 seen[key] = (voxel, res["time"], res["delta"])
                 rows.append((*label, res, ""))
                 print(f"  {name} voxel={voxel} views={views}: {res['voxels']} voxels, "
-                      f"{res['time']:.2f} s", flush=True)
-    print("\n| config | voxel (m) | views | voxels | forward (s) | cpu (s) | runs | "
-          "peak RSS (MiB) | +fwd (MiB) | load | note |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+                      f"{res['time']:.2f} s, cpu {res['cpu']:.2f} s, floor {res['floor']:.2f} s",
+                      flush=True)
+    print("\n| config | voxel (m) | views | voxels | forward (s) | cpu (s) | floor (s) | "
+          "forward / floor | GEMMs | GFLOP | runs | peak RSS (MiB) | +fwd (MiB) | load | note |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, voxel, views, res, note in rows:
         if res is None:
-            print(f"| {name} | {voxel} | {views} | | | | | | | | {note} |")
+            print(f"| {name} | {voxel} | {views} |" + " |" * 11 + f" {note} |")
         else:
             print(f"| {name} | {voxel} | {views} | {res['voxels']} | {res['time']:.2f} | "
-                  f"{res['cpu']:.2f} | {res['runs']} | {res['peak'] / 2**20:.0f} | "
-                  f"{res['delta'] / 2**20:.0f} | {res['load']:.1f} | |")
-    print("load: 1-minute load average when the case ended (2 cores; > 2 means shared)")
+                  f"{res['cpu']:.2f} | {res['floor']:.2f} | {res['ratio']:.2f} | "
+                  f"{res['gemms']} | {res['gflop']:.1f} | {res['runs']} | "
+                  f"{res['peak'] / 2**20:.0f} | {res['delta'] / 2**20:.0f} | {res['load']:.1f} | |")
+    print("load: 1-minute load average when the case ended (2 cores; > 2 means shared); "
+          "forward / floor: median over the runs of cpu / floor, each pair timed back to back")
 
 
 if __name__ == "__main__":
