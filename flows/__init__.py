@@ -21,3 +21,8 @@ for _k, _v in {
     "PREFECT_LOGGING_TO_API_ENABLED": "false",
 }.items():
     _os.environ.setdefault(_k, _v)
+
+# Open3D-ML (scikit-learn, scipy.stats: ~1.9 s of ``import open3d``) loads only if something uses it.
+from flows.open3d_import import defer_unused_open3d_modules as _defer_open3d_ml  # noqa: E402
+
+_defer_open3d_ml()

@@ -38,6 +38,17 @@ def _check(cfg: DictConfig, config_name: str, command: str) -> None:
         raise SystemExit(2) from None
 
 
+def _spawn_prefect_api(cfg: DictConfig, output_dir: str) -> None:
+    """Prefect's API server spawned before the heavy imports, not waited on: its ~7 CPU-s of
+    start-up run on the other core while this process imports (``flows.prefect_api.
+    spawn_ephemeral_server``). Prefect's logging is set up first, as the run does it."""
+    from flows.cli_console import log_file, prefect_logs_to_file
+    from flows.prefect_api import spawn_ephemeral_server
+
+    prefect_logs_to_file(log_file(output_dir))
+    spawn_ephemeral_server(cfg.runner.get("prefect_api_url"))
+
+
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="config")
 def run_app(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
@@ -50,7 +61,9 @@ def run_app(cfg: DictConfig) -> None:
     except Exception:  # noqa: BLE001  (a config the checks below refuse by name)
         pass
     _check(cfg, "config", "run")
-    from flows.reconstruct import run_scene, summary_lines
+    if cfg.runner.orchestrator == "prefect":
+        _spawn_prefect_api(cfg, out)
+    from flows.reconstruct import run_scene, summary_lines  # Open3D, zarr, numba: while the server starts
 
     metrics = run_with_console(cfg, out, run_scene)
     for line in summary_lines(metrics, out):

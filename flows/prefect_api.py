@@ -137,7 +137,8 @@ class EphemeralServer:
         import httpx
 
         deadline = time.monotonic() + timeout_s
-        self._spawn()
+        if self.process is None:  # else spawned early (``spawn_ephemeral_server``): only waited on here
+            self._spawn()
         while time.monotonic() < deadline:
             code = self.process.poll()
             if code == 3:  # uvicorn: the port was taken between the check and its bind
@@ -170,7 +171,33 @@ class EphemeralServer:
 
 
 _server: EphemeralServer | None = None
+_early: EphemeralServer | None = None  # spawned by ``spawn_ephemeral_server``, not yet waited on
 _server_lock = threading.Lock()
+
+
+def spawn_ephemeral_server(api_url: str | None = None) -> bool:
+    """Start this process's ephemeral server now and return at once (True when one was spawned);
+    ``ephemeral_api_url`` waits for it later. Nothing is spawned when ``api_url``, Prefect's
+    ``PREFECT_API_URL`` setting or the variable names a server, or one is up already.
+
+    Why: the server's start-up is ~7 CPU-s in its own process (its imports, the database): 7-23 s
+    of wall time that ``semrecon run`` spent waiting before its first step. Spawned right after the
+    config checks, it starts on the other core while this process imports Open3D, torch and the
+    steps, and the wait that is left is short. Call from the main thread (the parent-death signal
+    follows the spawning thread) and after Prefect's logging is set up (this imports Prefect)."""
+    global _early
+    from prefect.settings import PREFECT_API_URL
+
+    if api_url or PREFECT_API_URL.value() or os.environ.get("PREFECT_API_URL"):
+        return False
+    with _server_lock:
+        if _early is not None or (_server is not None and _server.process is not None and _server.process.poll() is None):
+            return False
+        server = EphemeralServer()
+        server._spawn()
+        atexit.register(server.stop)
+        _early = server
+        return True
 
 
 def ephemeral_api_url(attempts: int = ATTEMPTS) -> str:
@@ -182,7 +209,7 @@ def ephemeral_api_url(attempts: int = ATTEMPTS) -> str:
     one database on 2 loaded cores (load 8-11) each answered after ~3 min, and a restart after 90 s
     only started over (all four failed three times). A server that exits is started again at once,
     up to ``attempts`` times."""
-    global _server
+    global _server, _early
     with _server_lock:
         if _server is not None and _server.process is not None and _server.process.poll() is None:
             return _server.api_url
@@ -191,7 +218,7 @@ def ephemeral_api_url(attempts: int = ATTEMPTS) -> str:
         deadline = time.monotonic() + budget
         errors = []
         for attempt in range(attempts):
-            server = EphemeralServer()
+            server, _early = (_early or EphemeralServer()), None
             try:
                 server.start(max(deadline - time.monotonic(), 0.0))
             except PrefectStartupError as e:

@@ -7,12 +7,33 @@ ids, ground-truth camera-to-world poses) are ray-cast on demand, with the dense 
 ground truth. Same config, same bytes.
 """
 
+import importlib
+
 from tasks.synthetic.config import FOOTPRINTS, ROOM_TYPES, SyntheticConfig
-from tasks.synthetic.dataset import frame_rng, open_synthetic_sequence, sensor_model
-from tasks.synthetic.layout import generate_scene
-from tasks.synthetic.render import Render, SceneRenderer, SensorModel
-from tasks.synthetic.scene import Scene, SceneMesh, SceneObject, ground_truth, scene_mesh
-from tasks.synthetic.trajectory import CameraPath, camera_path, free_space, look_pose
+
+# The rest is imported on first use (PEP 562): the config checks of ``semrecon run`` read
+# ``SyntheticConfig`` only, and the renderer's import (Open3D, cv2, ~3 CPU-s) then happens after
+# the run's first line and its Prefect server's spawn, not before.
+_LAZY = {
+    "frame_rng": "dataset", "open_synthetic_sequence": "dataset", "sensor_model": "dataset",
+    "generate_scene": "layout",
+    "Render": "render", "SceneRenderer": "render", "SensorModel": "render",
+    "Scene": "scene", "SceneMesh": "scene", "SceneObject": "scene", "ground_truth": "scene", "scene_mesh": "scene",
+    "CameraPath": "trajectory", "camera_path": "trajectory", "free_space": "trajectory", "look_pose": "trajectory",
+}  # fmt: skip
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f"tasks.synthetic.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'tasks.synthetic' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 VERSION = "1"
 

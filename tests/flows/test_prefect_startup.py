@@ -138,3 +138,38 @@ def test_a_sigkilled_run_leaves_no_prefect_server(tmp_path):
     finally:
         run.kill()
         run.wait()
+
+
+_FAKE_UVICORN = textwrap.dedent(
+    """
+    # Stands in for `python -m uvicorn ... --port N`: answers every GET with 200 on that port.
+    import http.server, sys
+    port = int(sys.argv[sys.argv.index("--port") + 1])
+    class Ok(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.end_headers()
+        def log_message(self, *a):
+            pass
+    http.server.HTTPServer(("127.0.0.1", port), Ok).serve_forever()
+    """
+)
+
+
+def test_a_server_spawned_early_is_the_one_the_run_waits_for(tmp_path, monkeypatch):
+    (tmp_path / "uvicorn.py").write_text(_FAKE_UVICORN)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    monkeypatch.setattr(prefect_api, "_server", None)
+    monkeypatch.setattr(prefect_api, "_early", None)
+    assert not prefect_api.spawn_ephemeral_server("http://127.0.0.1:4200/api")  # a standing server: nothing spawned
+    assert prefect_api._early is None
+    assert prefect_api.spawn_ephemeral_server(None)
+    early = prefect_api._early
+    try:
+        assert early.process.poll() is None and not prefect_api.spawn_ephemeral_server(None)  # one server, not two
+        url = prefect_api.ephemeral_api_url(attempts=1)
+        assert url == early.api_url and prefect_api._server is early and prefect_api._early is None
+        assert not prefect_api.spawn_ephemeral_server(None)  # the one that is up serves the rest of the process
+    finally:
+        early.stop()
