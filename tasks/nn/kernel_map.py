@@ -20,6 +20,9 @@ Conventions, used by every sparse layer in ``tasks.nn``:
   with ``coord_A[in_row] = coord_B[out_row] + offset_k``; the convolution is
   ``out[out_row] += in[in_row] @ W[k]``. A transposed convolution from coarse B to fine A uses
   the same pairs with the roles swapped (as MinkowskiEngine does), so one map serves both.
+* Neighbour search (``build_kernel_map``): a dense grid of input rows over the bounding box
+  when it has at most ``GRID_CELLS_PER_QUERY`` cells per query (a room at 2-5 cm: ~1 cell per
+  query), else the sorted keys and ``searchsorted``; the same pairs in the same order either way.
 """
 
 from __future__ import annotations
@@ -135,43 +138,103 @@ def _group_by_offset(k_ids: torch.Tensor, in_idx: torch.Tensor, out_idx: torch.T
     return in_idx, out_idx, splits
 
 
+# The dense lookup grid is used while it has at most this many cells per query (and at most
+# GRID_MAX_CELLS): a grid read is one gather per query against searchsorted's ~log2(N) scattered
+# reads (the paper preset's 5x5x5 stem searches 62 offsets per voxel).
+GRID_CELLS_PER_QUERY = 8
+GRID_MAX_CELLS = 1 << 25  # 128 MB of int32
+
+
+def _grid_neighbours(in_coords: torch.Tensor, out_coords: torch.Tensor, offsets: torch.Tensor,
+                     step: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """(found (S, n_out) bool, input row of each found pair in row-major order) by a dense grid
+    of input rows over the bounding box of the inputs and of every query; None when that grid
+    would be too large. ``step`` divides every coordinate and offset (the input's stride)."""
+    n_q = offsets.shape[0] * out_coords.shape[0]
+    lo = torch.minimum(in_coords.min(0).values, out_coords.min(0).values)
+    hi = torch.maximum(in_coords.max(0).values, out_coords.max(0).values)
+    lo[1:] += offsets.min(0).values.clamp(max=0)
+    hi[1:] += offsets.max(0).values.clamp(min=0)
+    lo[0] = 0
+    dims = ((hi - lo) // torch.tensor([1, step, step, step], device=lo.device) + 1).tolist()
+    cells = dims[0] * dims[1] * dims[2] * dims[3]
+    if cells > min(GRID_MAX_CELLS, GRID_CELLS_PER_QUERY * n_q) or in_coords.shape[0] >= 2**31:
+        return None
+    scale = torch.tensor([1, step, step, step], device=lo.device)
+    place = torch.tensor([dims[1] * dims[2] * dims[3], dims[2] * dims[3], dims[3], 1],
+                         device=lo.device)
+    lin_in = (((in_coords - lo) // scale) * place).sum(1)
+    lin_out = (((out_coords - lo) // scale) * place).sum(1)
+    grid = torch.full((cells,), -1, dtype=torch.int32, device=lo.device)
+    grid[lin_in] = torch.arange(in_coords.shape[0], dtype=torch.int32, device=lo.device)
+    deltas = ((offsets // step) * place[1:]).sum(1)
+    q = lin_out.unsqueeze(0) + deltas.unsqueeze(1)  # (S, n_out), inside the grid by the box
+    rows = grid.index_select(0, q.reshape(-1)).view(q.shape)
+    found = rows >= 0
+    return found, rows[found].long()
+
+
+def _search_neighbours(in_sorted_keys: torch.Tensor, in_order: torch.Tensor,
+                       out_keys: torch.Tensor, offsets: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``_grid_neighbours``'s result by sorted keys + searchsorted (any extent)."""
+    n_in = in_sorted_keys.shape[0]
+    q = out_keys.unsqueeze(0) + offset_keys(offsets).unsqueeze(1)  # (S, n_out)
+    if n_in == 0 or out_keys.shape[0] == 0:
+        return torch.zeros_like(q, dtype=torch.bool), q.new_zeros(0)
+    pos = torch.searchsorted(in_sorted_keys, q).clamp_(max=n_in - 1)
+    found = in_sorted_keys[pos] == q
+    return found, in_order[pos[found]]
+
+
 def build_kernel_map(in_sorted_keys: torch.Tensor, in_order: torch.Tensor,
                      out_keys: torch.Tensor, offsets: torch.Tensor,
-                     submanifold: bool = False) -> KernelMap:
-    """Neighbour map by sort + searchsorted: for every output row and offset, look up
-    ``key(out) + delta(offset)`` among the sorted input keys.
+                     submanifold: bool = False, in_coords: torch.Tensor | None = None,
+                     out_coords: torch.Tensor | None = None, step: int = 1) -> KernelMap:
+    """Neighbour map: for every output row and offset, the input row at ``out + offset``.
 
+    With ``in_coords`` / ``out_coords`` (the sets behind the keys; ``step`` divides every
+    coordinate and offset) a dense grid of input rows answers the queries while it stays small
+    (``GRID_CELLS_PER_QUERY``); otherwise ``key(out) + delta(offset)`` is looked up among the
+    sorted input keys. Both give the same pairs in the same order.
     ``in_sorted_keys`` / ``in_order``: the input keys sorted and the permutation that sorts them.
     ``submanifold``: input and output sets are the same and the offsets symmetric, so only half
     the offsets are searched; offset ``K-1-k`` (= -offset_k) gets the swapped pairs of ``k``.
+    Pairs are grouped by offset, each offset's in the order of its output rows (mirrored
+    offsets: of their input rows), with no sort.
     """
     kv = offsets.shape[0]
     n_in, n_out = in_sorted_keys.shape[0], out_keys.shape[0]
-    deltas = offset_keys(offsets)
-    if submanifold:
-        centre = kv // 2
-        search = torch.arange(centre, device=out_keys.device)
-    else:
-        search = torch.arange(kv, device=out_keys.device)
-    q = out_keys.unsqueeze(0) + deltas[search].unsqueeze(1)  # (S, n_out)
-    if n_in == 0 or n_out == 0:
-        pos = torch.zeros_like(q)
-        found = torch.zeros_like(q, dtype=torch.bool)
-    else:
-        pos = torch.searchsorted(in_sorted_keys, q).clamp_(max=n_in - 1)
-        found = in_sorted_keys[pos] == q
-    s_ids, o_rows = found.nonzero(as_tuple=True)  # sorted by s, then output row
-    i_rows = in_order[pos[s_ids, o_rows]]
-    k_ids = search[s_ids]
+    centre = kv // 2
+    search = torch.arange(centre if submanifold else kv, device=out_keys.device)
+    hit = None
+    if in_coords is not None and n_in and n_out:
+        hit = _grid_neighbours(in_coords, out_coords, offsets[search], step)
+    if hit is None:
+        hit = _search_neighbours(in_sorted_keys, in_order, out_keys, offsets[search])
+    found, i_rows = hit
+    o_rows = found.nonzero(as_tuple=True)[1]  # sorted by offset, then output row
+    counts = found.sum(1).tolist()
     if not submanifold:
-        in_idx, out_idx, splits = _group_by_offset(k_ids, i_rows, o_rows, kv, presorted=True)
-        return KernelMap(in_idx, out_idx, splits, kv, n_in, n_out)
+        return KernelMap(i_rows, o_rows, _splits(range(kv), counts), kv, n_in, n_out)
     rows = torch.arange(n_out, device=out_keys.device)
-    k_all = torch.cat([k_ids, torch.full_like(rows, centre), (kv - 1) - k_ids])
-    in_all = torch.cat([i_rows, rows, o_rows])
-    out_all = torch.cat([o_rows, rows, i_rows])
-    in_idx, out_idx, splits = _group_by_offset(k_all, in_all, out_all, kv, presorted=False)
+    ends = torch.tensor(counts).cumsum(0).tolist()
+    block = [(e - c, e) for c, e in zip(counts, ends)]  # each searched offset's pairs
+    mirrored = [(i_rows[a:b], o_rows[a:b]) for a, b in reversed(block)]  # k = centre+1 ..
+    in_idx = torch.cat([i_rows, rows, *(o for _, o in mirrored)])
+    out_idx = torch.cat([o_rows, rows, *(i for i, _ in mirrored)])
+    splits = _splits(range(kv), counts + [n_out] + counts[::-1])
     return KernelMap(in_idx, out_idx, splits, kv, n_in, n_out, identity_k=centre)
+
+
+def _splits(ks, counts) -> list[tuple[int, int, int]]:
+    """(k, start, stop) of the non-empty offsets, pairs stored offset after offset."""
+    splits, start = [], 0
+    for k, n in zip(ks, counts):
+        if n:
+            splits.append((k, start, start + n))
+        start += n
+    return splits
 
 
 def build_child_map(in_coords: torch.Tensor, parent_idx: torch.Tensor, out_coords: torch.Tensor,

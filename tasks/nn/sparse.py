@@ -4,8 +4,8 @@
 
 Conventions (detail in the modules named):
 * coordinates: int64 (N, 4) ``(batch, x, y, z)`` in finest-voxel units, batch in [0, 4095],
-  x, y, z in [-65536, 65535]; int64 key encoding and neighbour search by sort + searchsorted
-  (``tasks.nn.kernel_map``);
+  x, y, z in [-65536, 65535]; int64 key encoding; neighbour search by a dense grid of rows
+  where the bounding box is small, by sort + searchsorted elsewhere (``tasks.nn.kernel_map``);
 * ``SparseTensor`` and its shared ``CoordinateManager``, which builds each coordinate set and
   kernel map once per (stride, kernel size, dilation) (``tasks.nn.sparse_tensor``);
 * layers and weight layout ``(K**3, C_in, C_out)``, offset index ``ix + K*iy + K*K*iz``, the same

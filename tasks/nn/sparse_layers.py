@@ -8,7 +8,8 @@ is ``kernel_to_conv3d_weight(kernel)`` for ``torch.nn.functional.conv3d`` on a g
 ``[x, y, z]`` (and ``kernel_to_conv_transpose3d_weight`` for ``conv_transpose3d``).
 
 Each convolution is gather-GEMM-scatter per non-empty kernel offset
-(``index_select -> mm -> index_add_``), the submanifold centre offset as one plain matmul; the
+(``index_select -> mm -> index_add_``, into two buffers reused by every offset), the submanifold
+centre offset as one plain matmul; the
 backward pass is the same loop with the map read backwards (input gradient) and one
 ``gathered_in.T @ gathered_grad`` per offset (weight gradient), so nothing per offset is kept
 for backward. Results are deterministic on CPU (``index_add_`` accumulates in order there; on
@@ -31,16 +32,23 @@ from tasks.nn.sparse_tensor import SparseTensor
 
 def _gather_gemm_scatter(feats: torch.Tensor, weight: torch.Tensor, in_idx: torch.Tensor,
                          out_idx: torch.Tensor, km: KernelMap, n_out: int) -> torch.Tensor:
-    """out[out_idx] += feats[in_idx] @ weight[k], offset by offset; weight (K, C_in, C_out)."""
+    """out[out_idx] += feats[in_idx] @ weight[k], offset by offset; weight (K, C_in, C_out).
+
+    The gathered rows and their products go to two buffers sized for the largest offset, made
+    once per call: a fresh multi-MB tensor per offset costs page faults and zeroing."""
     ident = km.identity_k
     if ident is not None:
         out = feats @ weight[ident]
     else:
         out = feats.new_zeros((n_out, weight.shape[2]))
+    largest = max((b - a for k, a, b in km.splits if k != ident), default=0)
+    gathered = feats.new_empty((largest, feats.shape[1]))
+    product = feats.new_empty((largest, weight.shape[2]))
     for k, a, b in km.splits:
         if k == ident:
             continue
-        out.index_add_(0, out_idx[a:b], feats.index_select(0, in_idx[a:b]) @ weight[k])
+        g = torch.index_select(feats, 0, in_idx[a:b], out=gathered[:b - a])
+        out.index_add_(0, out_idx[a:b], torch.mm(g, weight[k], out=product[:b - a]))
     return out
 
 

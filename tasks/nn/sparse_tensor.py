@@ -154,7 +154,9 @@ class CoordinateManager:
                                      device=self._coords[in_stride].device)
             sorted_keys, order = self._sorted[in_stride]
             km = build_kernel_map(sorted_keys, order, self._keys[out_stride], offsets,
-                                  submanifold=(factor == 1 and kernel_size % 2 == 1))
+                                  submanifold=(factor == 1 and kernel_size % 2 == 1),
+                                  in_coords=self._coords[in_stride],
+                                  out_coords=self._coords[out_stride], step=in_stride)
         self.stats["kernel_map_builds"] += 1
         self._kernel_maps[key] = km
         return km

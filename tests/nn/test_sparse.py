@@ -16,7 +16,7 @@ from tasks.nn.sparse import (COORD_MAX, COORD_MIN, SparseBatchNorm, SparseConv3d
                              coordinate_max_pool, decode_keys, encode_keys, global_max_pool,
                              kernel_offsets, kernel_to_conv3d_weight,
                              kernel_to_conv_transpose3d_weight, max_pool_onto, segment_max,
-                             sparse_cat, voxelize)
+                             sparse_cat, sparse_conv, voxelize)
 
 ORIGIN = -8
 BOX = 16
@@ -329,3 +329,54 @@ def test_two_level_encoder_decoder_with_skip_concat_backpropagates():
     grads = torch.autograd.grad(out.feats.square().mean(), params)
     assert all(torch.isfinite(g).all() and g.abs().sum() > 0 for g in grads)
     assert x.manager.stats["kernel_map_builds"] == 3  # stride-1 k3, 1->2 k2, stride-2 k3
+
+
+def naive_pairs(in_coords, out_coords, offsets, submanifold):
+    """Pairs (k, in_row, out_row) by a dict of coordinates, in the map's documented order: by
+    offset, then output row (the mirrored half of a submanifold map: by input row)."""
+    rows = {tuple(c): i for i, c in enumerate(in_coords.tolist())}
+    centre = len(offsets) // 2
+    pairs = []
+    for k, d in enumerate(offsets.tolist()):
+        found = [(rows[q], o) for o, (b, *xyz) in enumerate(out_coords.tolist())
+                 if (q := (b, *(a + e for a, e in zip(xyz, d)))) in rows]
+        if submanifold and k > centre:
+            found.sort()
+        pairs += [(k, i, o) for i, o in found]
+    return pairs
+
+
+@pytest.mark.parametrize("path", ["grid", "search"])
+@pytest.mark.parametrize("kernel_size,dilation,in_stride,factor",
+                         [(3, 1, 1, 1), (5, 1, 1, 1), (3, 2, 1, 1), (3, 1, 2, 1), (3, 1, 1, 2),
+                          (2, 1, 1, 1), (4, 1, 2, 2)])
+def test_kernel_map_pairs_equal_a_naive_coordinate_lookup(monkeypatch, path, kernel_size,
+                                                          dilation, in_stride, factor):
+    from tasks.nn import kernel_map as kernel_map_module
+    if path == "search":  # the grid is never small enough: every query by searchsorted
+        monkeypatch.setattr(kernel_map_module, "GRID_CELLS_PER_QUERY", 0)
+    x = random_tensor(1, stride=in_stride, seed=11)
+    m = x.manager
+    out_stride = in_stride * factor
+    km = m.kernel_map(in_stride, out_stride, kernel_size, dilation)
+    offsets = kernel_offsets(kernel_size, in_stride, dilation)
+    submanifold = factor == 1 and kernel_size % 2 == 1
+    got = [(k, int(i), int(o)) for k, a, b in km.splits
+           for i, o in zip(km.in_idx[a:b], km.out_idx[a:b])]
+    assert got == naive_pairs(m.coords(in_stride), m.coords(out_stride), offsets, submanifold)
+    assert km.identity_k == (len(offsets) // 2 if submanifold else None)
+
+
+@pytest.mark.parametrize("layer", ["subm", "strided", "transposed"])
+def test_sparse_conv_passes_gradcheck_in_double(layer):
+    coords = random_coords(n=60, seed=12)
+    m = SparseTensor(torch.zeros(len(coords), 1), coords).manager
+    km = {"subm": lambda: m.kernel_map(1, 1, 3), "strided": lambda: m.kernel_map(1, 2, 3),
+          "transposed": lambda: m.kernel_map(1, 2, 2).transposed()}[layer]()
+    assert len(km.splits) > 4
+    g = torch.Generator().manual_seed(13)
+    feats = torch.randn(km.n_in, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    kernel = torch.randn(km.kernel_volume, 2, 3, generator=g, dtype=torch.float64,
+                         requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f, w: sparse_conv(f, w, km), (feats, kernel),
+                                    fast_mode=True)
