@@ -28,24 +28,19 @@
 from __future__ import annotations
 
 import contextlib
-import copy
-import hashlib
 import json
 import logging
 import os
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Callable
 
 from omegaconf import DictConfig, OmegaConf
 
 from flows import config as _config  # noqa: F401  (registers the resolvers)
-from flows import datasets
+from flows.batch_scenes import BatchResult, SceneJob, batch_folder, read_back, scene_jobs, scene_names  # noqa: F401 (the tests')
 from flows.batch_table import aggregate_rows, scene_row, summary_lines, write_tables  # noqa: F401 (summary_lines: the CLI)
-from flows.store import ArtifactStore
-from flows.store_names import scene_folder
 
 log = logging.getLogger("semrecon")
 
@@ -53,116 +48,51 @@ RUNNERS = ("sequential", "threads", "processes", "dask")
 LOG_TOPIC = "semrecon-log"  # Dask event topic: the workers' semrecon log records, re-logged by the driver
 
 
-@dataclass(frozen=True)
-class SceneJob:
-    scene: str
-    cfg: dict  # the resolved config of `semrecon run` for this scene (no `batch` key)
-    output_dir: str
-
-
-@dataclass
-class BatchResult:
-    folder: str
-    rows: list[dict]
-    aggregate: dict[str, dict]
-    wall_s: float
-    startup_s: float = 0.0  # Prefect API + task runner (Dask cluster) start, before the first scene
-    extra: dict = field(default_factory=dict)
-
-
-# -- scenes ---------------------------------------------------------------------------------------
-def scene_names(cfg: DictConfig) -> list[str]:
-    """The batch's scenes, in order (synthetic: seeds as ``room%04d`` names are derived later)."""
-    b, d = cfg.batch, cfg.dataset
-    if b.get("scenes_file"):
-        lines = open(str(b.scenes_file)).read().splitlines()
-        return [ln.split("#")[0].strip() for ln in lines if ln.split("#")[0].strip()]
-    if d.name == "synthetic":
-        seeds = list(b.seeds) if b.get("seeds") is not None else list(range(int(b.num_scenes)))
-        return [str(int(s)) for s in seeds]
-    from tasks.io import list_scenes
-
-    if not d.get("root"):
-        raise ValueError(f"semrecon batch dataset={d.name}: set dataset.root (and dataset.split or batch.scenes_file)")
-    return list_scenes(str(d.name), str(d.root), d.get("split"))
-
-
-def batch_folder(cfg: DictConfig) -> str:
-    """``<paths.outputs>/batch/<batch.name or dataset-hash>``: the same command, the same folder."""
-    if cfg.batch.get("name"):
-        return os.path.join(str(cfg.paths.outputs), "batch", str(cfg.batch.name))
-    shared = OmegaConf.to_container(cfg, resolve=True)
-    for k in ("batch", "runner"):
-        shared.pop(k, None)
-    shared["paths"].pop("outputs", None)
-    for k in ("seed", "scene", "split"):
-        shared["dataset"].pop(k, None)
-    digest = hashlib.sha256(json.dumps(shared, sort_keys=True, default=str).encode()).hexdigest()[:10]
-    return os.path.join(str(cfg.paths.outputs), "batch", f"{cfg.dataset.name}-{digest}")
-
-
-def scene_jobs(cfg: DictConfig, folder: str) -> list[SceneJob]:
-    base = OmegaConf.to_container(cfg, resolve=True)
-    base.pop("batch", None)
-    overrides = OmegaConf.to_container(cfg.batch.scene_overrides, resolve=True) if cfg.batch.get("scene_overrides") else {}
-    jobs = []
-    for name in scene_names(cfg):
-        scene_cfg = copy.deepcopy(base)
-        if cfg.dataset.name == "synthetic" and not cfg.batch.get("scenes_file"):
-            scene_cfg["dataset"]["seed"] = int(name)
-        else:
-            scene_cfg["dataset"]["scene"] = name
-        scene = datasets.scene_id(OmegaConf.create(scene_cfg["dataset"]))
-        extra = overrides.get(scene) or []
-        if extra:
-            scene_cfg = OmegaConf.to_container(OmegaConf.merge(scene_cfg, OmegaConf.from_dotlist(list(extra))), resolve=True)
-        jobs.append(SceneJob(scene, scene_cfg, os.path.join(folder, "scenes", scene_folder(scene))))
-    if len({j.scene for j in jobs}) != len(jobs):
-        raise ValueError(f"batch: scene names repeat: {[j.scene for j in jobs]}")
-    return jobs
-
-
 # -- one scene --------------------------------------------------------------------------------------
-def read_back(job: SceneJob) -> dict | None:
-    """The scene's metrics.json if it was written with this config and every artifact it names is
-    still complete in the store (the store stays the source of truth), else None."""
-    path = os.path.join(job.output_dir, "metrics.json")
-    if not os.path.isfile(path):
-        return None
-    try:
-        metrics = json.load(open(path))
-    except (OSError, json.JSONDecodeError):
-        return None
-    if _comparable(metrics.get("provenance", {}).get("config", {})) != _comparable(job.cfg):
-        return None
-    store = ArtifactStore(job.cfg["paths"]["store"])
-    for step, s in metrics.get("steps", {}).items():
-        if store.lookup(metrics["dataset"], metrics["scene"], step, s["key"]) is None:
-            return None
-    return metrics
-
-
-def _comparable(cfg: dict) -> str:
-    cfg = {k: v for k, v in cfg.items() if k != "runner"}  # progress bars, API URL: not the result
-    return json.dumps(cfg, sort_keys=True, default=str)
+SCENE_LOG = "scene.log"  # in the scene's folder: the traceback of its failure
 
 
 def run_scene_job(job: SceneJob, orchestrated: bool, submitted: float | None = None) -> dict:
     """One scene, in whatever process or thread the runner put it: the Prefect subflow (``orchestrated``),
     or plain calls. Returns its metrics plus ``_phases``: wall-clock stamps and seconds of the
-    orchestration around the scene's own work (``flows.batch.phase_summary`` sums them)."""
+    orchestration around the scene's own work (``flows.batch.phase_summary`` sums them).
+
+    The scene's console is a single run's: its first line (what runs, on which data, where its
+    outputs go), its step lines with "[k/n]", and on failure the traceback in ``scene.log`` in its
+    folder. The failing step and that path travel with the exception (``semrecon_failure``) to the
+    driver, which prints the two short lines (``_record``)."""
+    from flows.cli_console import failed_step, first_line, write_traceback
     from flows.reconstruct import reconstruct
 
     phases = {"submitted": submitted, "task_in": time.time(), "worker": f"{os.getpid()}/{threading.get_ident()}"}
     worker_logging()
     os.makedirs(job.output_dir, exist_ok=True)
-    if orchestrated:
-        metrics = dict(_timed_scene_flow(phases)(job.cfg, job.output_dir))
-    else:
-        metrics = dict(reconstruct(OmegaConf.create(job.cfg), job.output_dir).metrics)
+    cfg = OmegaConf.create(job.cfg)
+    log.info("%s", first_line(cfg, job.output_dir, lead=f"[{job.scene}] scene"))
+    try:
+        if orchestrated:
+            metrics = dict(_timed_scene_flow(phases)(job.cfg, job.output_dir))
+        else:
+            metrics = dict(reconstruct(cfg, job.output_dir).metrics)
+    except Exception as e:
+        path = write_traceback(os.path.join(job.output_dir, SCENE_LOG), e, f"scene {job.scene} failed")
+        e.semrecon_failure = {"step": failed_step(e), "log": path}  # pickled with it to the driver
+        raise
     phases["task_out"] = time.time()
     metrics["_phases"] = phases
     return metrics
+
+
+def scene_failure_lines(job: SceneJob, exc: BaseException) -> list[str]:
+    """"[room0001] scene failed in step poses (synthetic/room0001): ValueError: ..." and the path
+    of the scene's log with the traceback (written where the scene ran)."""
+    from flows.cli_console import failed_step, failure_lines, scene_name
+
+    info = getattr(exc, "semrecon_failure", None) or {}
+    where = scene_name(OmegaConf.create(job.cfg))
+    step = info.get("step") or failed_step(exc)
+    path = info.get("log") or os.path.join(job.output_dir, SCENE_LOG)
+    return failure_lines(exc, "scene", where, step, path, prefix=f"[{job.scene}] ")
 
 
 def _timed_scene_flow(phases: dict):
@@ -226,6 +156,7 @@ def worker_logging() -> None:
     reach the driver. A Dask worker forwards them as Dask events; a process-pool child (which
     inherits the driver's stderr) writes them there. The driver's own process is left alone."""
     global _worker_logging_done
+    from flows.cli_console import count_steps
     from flows.progress import in_worker_process
 
     with _worker_logging_lock:
@@ -241,6 +172,7 @@ def worker_logging() -> None:
             clear = "\r\x1b[2K" if getattr(sys.stderr, "isatty", lambda: False)() else ""  # over the scene bar's line
             handler.setFormatter(logging.Formatter(clear + "[%(asctime)s] %(message)s"))
         logger = logging.getLogger("semrecon")
+        count_steps(logger)  # "[k/n]" on the step lines, as in a single run's console
         logger.addHandler(handler)
         logger.setLevel(logging.INFO)
         logger.propagate = False  # not twice through whatever the worker's root logger prints
@@ -341,7 +273,8 @@ def _record(outcomes: dict, job: SceneJob, get: Callable[[], dict], bar, phases:
         log.info("[%s] scene done in %.1f s (computed: %s)", job.scene, metrics["wall_seconds"], steps)
     except Exception as e:  # a scene's failure is its row, not the batch's end
         outcomes[job.scene] = (None, f"{type(e).__name__}: {e}")
-        log.warning("[%s] scene failed: %s: %s", job.scene, type(e).__name__, e)
+        for line in scene_failure_lines(job, e):
+            log.warning("%s", line)
     bar.update(1)
 
 

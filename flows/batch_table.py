@@ -12,7 +12,7 @@ import numpy as np
 from flows.store import ArtifactStore
 
 if TYPE_CHECKING:
-    from flows.batch import BatchResult, SceneJob
+    from flows.batch_scenes import BatchResult, SceneJob
 
 # metrics.json keys that are not per-scene scalars (they go to their own columns or nowhere).
 _NOT_METRICS = {"dataset", "scene", "timings_s", "fps", "steps", "provenance", "skipped_frame_reasons", "semantic_steps",

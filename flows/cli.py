@@ -95,10 +95,15 @@ def train_app(cfg: DictConfig) -> None:
 
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="batch")
 def batch_app(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
     _check(cfg, "batch", "batch")
     from flows.batch import run_batch, summary_lines
+    from flows.cli_console import run_with_console
 
-    for line in summary_lines(run_batch(cfg)):
+    # A single run's console rules, per scene: step counter, Prefect's records in the log, short failures.
+    result = run_with_console(cfg, HydraConfig.get().runtime.output_dir, lambda c, _: run_batch(c), command="batch")
+    for line in summary_lines(result):
         print(line, flush=True)
 
 

@@ -1,4 +1,4 @@
-"""What ``semrecon run`` says on the terminal: a first line before the heavy imports (what runs, on
+"""What ``semrecon run`` (and each scene of ``semrecon batch``) says on the terminal: a first line before the heavy imports (what runs, on
 which data, where the outputs go), an overall step counter on the step lines, and on failure one
 or two lines (step, scene, cause) with the path of the log that holds the full traceback.
 
@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 log = logging.getLogger("semrecon")
 
 
-def first_line(cfg: DictConfig, output_dir: str) -> str:
+def first_line(cfg: DictConfig, output_dir: str, lead: str = "semrecon run") -> str:
     """\"semrecon run: synthetic/room0000, 150 frames 640x480, tracker=icp, segmenter=simulated,
     prefect -> outputs/runs/...": from the config alone (no frame read, nothing heavy imported)."""
     d = cfg.dataset
@@ -34,7 +34,7 @@ def first_line(cfg: DictConfig, output_dir: str) -> str:
     frames = f", {d.num_frames} frames" if d.get("num_frames") is not None else ""
     size = f" {d.width}x{d.height}" if d.get("width") and d.get("height") and d.name == "synthetic" else ""
     net = "network" if OmegaConf.select(cfg, "network.checkpoint") else "no network"
-    return (f"semrecon run: {d.name}/{scene}{where}{frames}{size}, tracker={cfg.tracker.method}, segmenter={cfg.segmenter.backend}, "
+    return (f"{lead}: {d.name}/{scene}{where}{frames}{size}, tracker={cfg.tracker.method}, segmenter={cfg.segmenter.backend}, "
             f"{net}, orchestrator={cfg.runner.orchestrator} -> {output_dir}")  # fmt: skip
 
 
@@ -111,36 +111,52 @@ def failed_step(exc: BaseException) -> str | None:
     return None
 
 
-def report_failure(exc: BaseException, cfg: DictConfig, output_dir: str) -> list[str]:
-    """Write the full traceback to the run's log; return the short lines for the terminal."""
-    path = log_file(output_dir)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
+def write_traceback(path: str, exc: BaseException, title: str) -> str:
+    """Append ``title`` and the full traceback of ``exc`` to the log at ``path``; returns the path."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path, "a") as f:
-        f.write("semrecon run failed:\n" + "".join(traceback.format_exception(exc)))
-    step = failed_step(exc)
-    try:
-        from flows.datasets import scene_id
+        f.write(f"{title}:\n" + "".join(traceback.format_exception(exc)))
+    return path
 
-        scene = f"{cfg.dataset.name}/{scene_id(cfg.dataset)}"
-    except (ValueError, KeyError, TypeError):
-        scene = str(cfg.dataset.name)
+
+def failure_lines(exc: BaseException, what: str, where: str, step: str | None, log_path: str, prefix: str = "") -> list[str]:
+    """The two terminal lines of a failure: "<what> failed in step <step> (<where>): <cause>" (the
+    cause's first line, at most 400 characters) and "full traceback: <log>"."""
     cause = f"{type(exc).__name__}: {exc}".strip()
     first = cause.splitlines()[0] if cause else type(exc).__name__
     if len(first) > 400:
         first = first[:400] + " ..."
-    return [f"semrecon run failed{f' in step {step}' if step else ''} ({scene}): {first}", f"full traceback: {path}"]
+    return [f"{prefix}{what} failed{f' in step {step}' if step else ''} ({where}): {first}", f"{prefix}full traceback: {log_path}"]
 
 
-def run_with_console(cfg: DictConfig, output_dir: str, run: Any) -> Any:
+def scene_name(cfg: DictConfig) -> str:
+    """"<dataset>/<scene>" of a run's config (the dataset alone where the scene cannot be named)."""
+    try:
+        from flows.datasets import scene_id
+
+        return f"{cfg.dataset.name}/{scene_id(cfg.dataset)}"
+    except (ValueError, KeyError, TypeError):
+        return str(cfg.dataset.name)
+
+
+def report_failure(exc: BaseException, cfg: DictConfig, output_dir: str, command: str = "run") -> list[str]:
+    """Write the full traceback to the run's log; return the short lines for the terminal."""
+    path = write_traceback(log_file(output_dir), exc, f"semrecon {command} failed")
+    return failure_lines(exc, f"semrecon {command}", scene_name(cfg), failed_step(exc), path)
+
+
+def run_with_console(cfg: DictConfig, output_dir: str, run: Any, command: str = "run") -> Any:
     """``run(cfg, output_dir)`` with the console of this module (after ``first_line``): the step
-    counter, Prefect's records in the log file, and a failure reported in 2 lines, exit status 1."""
+    counter, Prefect's records in the log file, and a failure reported in 2 lines, exit status 1.
+    ``semrecon batch`` runs under it too; each of its scenes reports its own failure
+    (``flows.batch``: the same two lines, prefixed with the scene, the traceback in its folder)."""
     counter = count_steps()
     try:
         if cfg.runner.orchestrator == "prefect":
             prefect_logs_to_file(log_file(output_dir))
         return run(cfg, output_dir)
     except Exception as e:  # noqa: BLE001  (every failure gets the short report and the log)
-        for line in report_failure(e, cfg, output_dir):
+        for line in report_failure(e, cfg, output_dir, command):
             print(line, file=sys.stderr, flush=True)
         raise SystemExit(1) from None
     finally:

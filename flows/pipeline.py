@@ -219,7 +219,7 @@ def hand_over_done(ctx: SceneContext, step: Step) -> None:
     ctx.pending.pop(step.name, None)
 
 
-_GROUP_RUNS = {"geometry": "always", "semantic": "with a segmenter these frames can feed (segmenter=none: not)",
+_GROUP_RUNS = {"geometry": "always", "semantic": "with a segmenter the frames can feed, not with segmenter=none",
                "network": "with network.checkpoint set, after the semantic steps"}  # fmt: skip
 _VARIANT = {_with_2d: "; a checkpoint with the 2D branch", _without_2d: "; a 3D-only checkpoint"}
 

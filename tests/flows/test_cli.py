@@ -14,11 +14,16 @@ def semrecon(*args, timeout=600):
     return out.stdout
 
 
-def test_run_help_lists_the_config_groups():
+def test_run_help_lists_the_config_groups_and_the_step_table():
+    from flows.pipeline import GROUPS
+
     text = semrecon("run", "--help")
     for group in ("dataset:", "tracker:", "tsdf:", "scoring:", "keyframes:", "runner:", "experiment:"):
         assert group in text
     assert "synthetic" in text and "rgbd_odometry" in text
+    for step in (s for g in GROUPS for s in g.steps):  # flows/pipeline.py's table, one line a step
+        assert f"  {step.name:<15}<- {', '.join(step.upstream) or '(the dataset)'}  [" in text, step.name
+    assert "hands its live volume to tsdf" in text and "needs checkpoint" in text
 
 
 def test_a_voxel_size_sweep_computes_the_poses_once_and_writes_one_output_per_member(tmp_path):

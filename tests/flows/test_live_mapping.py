@@ -5,6 +5,7 @@ poses, and the artifacts are those of the one-after-the-other run."""
 import numpy as np
 import pytest
 import zarr
+from omegaconf import OmegaConf
 
 from flows.config import compose
 from flows.reconstruct import reconstruct, reconstruct_scene_flow
@@ -61,40 +62,54 @@ def test_with_loop_closure_the_tsdf_is_fused_after_tracking(tmp_path):
     assert "live_mapping" not in timings(closed, "tsdf") and closed["mesh_vertices"] > 1000
 
 
-def test_a_live_volume_is_not_used_for_other_tsdf_settings_or_poses(tmp_path):
-    """The tsdf step takes the live volume only if it is the fusion of its own inputs."""
+class _Writer:  # what compute_tsdf writes, kept in memory
+    def __init__(self):
+        self.arrays, self.attrs, self.timings = {}, {}, {}
+
+    def put(self, name, data):
+        self.arrays[name] = data
+
+
+def test_a_live_volume_is_used_only_for_its_own_tsdf_settings_and_poses(tmp_path):
+    """A real live volume (LiveFusion over the run's frames and poses) is adopted by the tsdf step
+    for those poses and settings, and fused again for other TSDF settings or other poses."""
+    from flows.artifacts import read_camera
     from flows.geometry_steps import compute_tsdf
     from flows.steps import SceneContext
     from flows.store import ArtifactStore
+    from tasks.mapping.live_fusion import LiveFusion
+    from tasks.mapping.tsdf_mesh import TSDFParams
 
-    m = run(tmp_path, "a", "runner.live_mapping=thread")
-    cfg = compose([*SMALL, f"paths.store={tmp_path / 'a' / 'store'}", "tsdf.voxel_size=0.04"])
-    ctx = SceneContext(ArtifactStore(cfg.paths.store), "synthetic", "x", cfg, progress=False)
-
-    class Stale:  # a live result for other poses or settings
-        def matches(self, poses, params):
-            return False
-
-    ctx.pending["tsdf"] = Stale()
+    m = run(tmp_path, "a", "runner.live_mapping=off")
     fr = zarr.open_group(m["steps"]["frames"]["uri"], mode="r")
-    po = zarr.open_group(m["steps"]["poses"]["uri"], mode="r")
+    poses = zarr.open_group(m["steps"]["poses"]["uri"], mode="r")["poses"][:]
 
-    class Writer:
-        def __init__(self):
-            self.arrays, self.attrs, self.timings = {}, {}, {}
+    def tsdf_step(live, step_poses, *overrides):
+        cfg = compose([*SMALL, f"paths.store={tmp_path / 'a' / 'store'}", *overrides])
+        ctx = SceneContext(ArtifactStore(cfg.paths.store), "synthetic", "x", cfg, progress=False)
+        ctx.pending["tsdf"] = live
+        w = _Writer()
+        compute_tsdf(ctx, {"frames": fr, "poses": {"poses": step_poses}}, w)
+        assert "tsdf" not in ctx.pending  # taken or dropped, never left for a later step
+        return w
 
-        def put(self, name, data):
-            self.arrays[name] = data
+    params = TSDFParams(**OmegaConf.to_container(compose(SMALL).tsdf))
+    with LiveFusion(read_camera(fr), params, len(poses), "thread") as fusion:
+        for i, pose in enumerate(poses):
+            fusion.submit(i, pose, fr["color"][i], fr["depth"][i])
+        live = fusion.finish()
 
-    w = Writer()
-    compute_tsdf(ctx, {"frames": fr, "poses": po}, w)
-    assert "live_mapping" not in w.timings and "tsdf" not in ctx.pending
-    assert 0 < len(w.arrays["vertices"]) < m["mesh_vertices"]  # fused again, at 4 cm
+    same = tsdf_step(live, poses)
+    assert same.timings["live_mapping"] == "thread" and len(same.arrays["vertices"]) == m["mesh_vertices"]
+    coarser = tsdf_step(live, poses, "tsdf.voxel_size=0.04")
+    assert "live_mapping" not in coarser.timings and 0 < len(coarser.arrays["vertices"]) < m["mesh_vertices"]
+    moved = poses.copy()
+    moved[len(moved) // 2, :3, 3] += 0.05  # one pose other than the one the volume was fused with
+    other = tsdf_step(live, moved)
+    assert "live_mapping" not in other.timings and len(other.arrays["vertices"]) > 0
 
 
 def test_under_prefect_the_tsdf_task_gets_the_pose_task_s_live_volume(prefect_server, small_cfg, tmp_path):
-    from omegaconf import OmegaConf
-
     cfg = small_cfg("runner.live_mapping=thread", "segmenter=none")
     m = reconstruct_scene_flow()(OmegaConf.to_container(cfg, resolve=True), str(tmp_path / "run"))
     assert timings(m, "tsdf")["live_mapping"] == "thread"

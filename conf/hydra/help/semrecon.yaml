@@ -35,6 +35,9 @@ template: |
     experiment named deltas of the defaults (e.g. experiment=exact)
     sweep      declared sweeps, run with -m (e.g. -m +sweep=voxel_size)
 
+  Steps (flows/pipeline.py; each step <- its upstream steps [the config in its cache key]):
+  ${semrecon_step_graph:}
+
   == Config ==
   $CONFIG
   ${hydra.help.footer}
