@@ -12,6 +12,7 @@ import hydra
 from omegaconf import DictConfig
 
 from flows.config import CONF_DIR as _CONF
+from flows import cli_help as _cli_help  # noqa: F401  (registers ${semrecon_step_graph:} for --help)
 
 USAGE = """usage: semrecon COMMAND [OVERRIDES]
 

@@ -14,15 +14,6 @@ CONF_DIR = os.path.join(ROOT, "conf")
 OmegaConf.register_new_resolver("semrecon_root", lambda: ROOT, replace=True)
 
 
-def _step_graph() -> str:
-    """${semrecon_step_graph:} (``semrecon run --help``): the step table of ``flows.pipeline``, as text."""
-    from flows.pipeline import describe
-
-    return "\n".join(describe())
-
-
-OmegaConf.register_new_resolver("semrecon_step_graph", _step_graph, replace=True)
-
 
 def compose(overrides: Sequence[str] = (), config_name: str = "config") -> DictConfig:
     """The config ``semrecon run`` would see with these overrides (without Hydra's run folder)."""
