@@ -75,9 +75,14 @@ def cache_key(step: str, version: str, config: Any, upstream: Mapping[str, str])
 
 
 def chunk_compressors() -> tuple:
-    """Every array's bytes-to-bytes codecs: zarr's default zstd, then a CRC-32C of the compressed
-    chunk. ``CHUNK_CHECKSUMS = False`` only to measure what the checksums cost."""
-    zstd = ZstdCodec(level=0, checksum=False)
+    """Every array's bytes-to-bytes codecs: zstd at level 1, then a CRC-32C of the compressed
+    chunk. ``CHUNK_CHECKSUMS = False`` only to measure what the checksums cost.
+
+    Level 1, not zstd's default 3 (``level=0``): a demo frame (colour, depth, labels, instances)
+    is written in 25.7 instead of 31.9 ms CPU for 3 % more bytes (``benchmarks/store_append.py``).
+    The level changes chunk bytes only: digests and cache keys are of the decoded arrays, and
+    chunks of any level (the stores written at level 3) decode alike."""
+    zstd = ZstdCodec(level=1, checksum=False)
     return (zstd, Crc32cCodec()) if CHUNK_CHECKSUMS else (zstd,)
 
 

@@ -126,6 +126,20 @@ def test_verify_re_hashes_an_artifact_written_before_checksums_and_row_records(t
     assert [f.status for f in verify_store(store)] == ["damaged"]  # zstd fails: no checksum, still found
 
 
+def test_an_artifact_written_at_the_earlier_zstd_level_keeps_its_digest_and_verifies(tmp_path, monkeypatch):
+    from zarr.codecs import ZstdCodec
+
+    now = _frames_artifact(ArtifactStore(str(tmp_path / "now")))
+    monkeypatch.setattr(store_mod, "chunk_compressors", lambda: (ZstdCodec(level=0, checksum=False), Crc32cCodec()))
+    store = ArtifactStore(str(tmp_path / "before"))
+    before = _frames_artifact(store)  # as the store wrote it before level 1: zstd's default level
+    monkeypatch.undo()
+    assert store.open(before)["depth"].metadata.codecs[1].level == 0 and before.digest == now.digest
+    assert store.lookup(*(before.dataset, before.scene, before.step, before.key)) == before  # still cached
+    assert damaged_chunks(store, before) == [] and [f.status for f in verify_store(store)] == ["ok"]
+    np.testing.assert_array_equal(store.open(before)["depth"][...], ArtifactStore(str(tmp_path / "now")).open(now)["depth"][...])
+
+
 @pytest.fixture
 def geometry_run(small_cfg, tmp_path):
     cfg = small_cfg("runner.orchestrator=none", "runner.report=false", "segmenter=none")
