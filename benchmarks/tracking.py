@@ -64,7 +64,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tasks.geometry.camera import PinholeCamera  # noqa: E402
-from tasks.tracking.icp_tracker import ICPParams, ICPTracker, track_icp  # noqa: E402
+from tasks.tracking.icp_params import ICPParams  # noqa: E402
+from tasks.tracking.icp_tracker import ICPTracker, track_icp  # noqa: E402
 from tasks.metrics.trajectory import absolute_trajectory_error, relative_pose_error  # noqa: E402
 
 LIVINGROOM = ROOT.parent / "shared" / "data" / "augmented_icl_livingroom1"
@@ -329,6 +330,7 @@ def profile_icp(data: Data, params: ICPParams) -> list[str]:
     tasks.tracking.icp_kernels and tasks.tracking.icp_frames are wrapped in timers for the run."""
     import tasks.tracking.icp_frames as F
     import tasks.tracking.icp_kernels as K
+    import tasks.tracking.icp_photometric as P
 
     warm = ICPTracker(data.camera, params)  # numba loads its cache on the first calls
     for c, d in zip(data.colors[:3], data.depths[:3]):
@@ -347,8 +349,8 @@ def profile_icp(data: Data, params: ICPParams) -> list[str]:
 
         return run
 
-    patched = [(K, n, True) for n in ("icp_gauss_newton", "icp_normal_equations", "photometric_normal_equations",
-                                      "unpack_normal_equations")]
+    patched = [(K, n, True) for n in ("icp_gauss_newton", "icp_normal_equations", "unpack_normal_equations")]
+    patched += [(P, "photometric_normal_equations", True)]
     patched += [(F, n, False) for n in ("downsample_depth", "downsample_gray", "gradient_maps", "vertex_normal_maps")]
     originals = [(m, n, getattr(m, n)) for m, n, _ in patched]
     tr = ICPTracker(data.camera, params)

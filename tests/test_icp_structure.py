@@ -4,7 +4,9 @@ plane-to-plane residuals (same plane, parallel, perpendicular) in ICP's normal e
 import numpy as np
 
 from tasks.tracking.icp_structure import Plane, extract_planes, plane_normal_equations
-from tasks.tracking.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
+from tasks.tracking.icp_params import ICPParams
+from tasks.tracking.icp_registration import se3_exp
+from tasks.tracking.icp_tracker import ICPTracker, track_icp
 from tests.scenes import box_room_scene, look_at
 from tests.test_icp_tracker import CAM, relative_errors, render_rgbd, trajectory
 
@@ -30,7 +32,7 @@ def test_planes_of_a_room_corner_are_its_walls():
 def test_plane_normal_equations_are_the_gradient():
     rng = np.random.default_rng(0)
     ref = [Plane(np.array([0.0, 0.0, -1.0]), 2.0, 0.5), Plane(np.array([1.0, 0.0, 0.0]), 1.0, 0.3)]
-    T0 = _se3_exp(np.array([0.01, -0.02, 0.015, 0.02, -0.01, 0.03]))
+    T0 = se3_exp(np.array([0.01, -0.02, 0.015, 0.02, -0.01, 0.03]))
     # Source planes: the reference ones seen from T0, slightly off so every residual is nonzero.
     src = []
     for r in ref:
@@ -54,11 +56,11 @@ def test_plane_normal_equations_are_the_gradient():
                     c += 0.5 * w * (n1 @ r.normal) ** 2
         return c, g, m
 
-    T = T0 @ _se3_exp(np.array([0.005, 0.0, -0.004, 0.01, 0.0, -0.01]))
+    T = T0 @ se3_exp(np.array([0.005, 0.0, -0.004, 0.01, 0.0, -0.01]))
     c0, g, m = cost(T)
     assert m == 6  # two same-plane pairs (3 rows each counted as 2 constraints) and two perpendicular
     eps = 1e-6
-    fd = np.array([(cost(_se3_exp(e) @ T)[0] - cost(_se3_exp(-e) @ T)[0]) / (2 * eps) for e in np.eye(6) * eps])
+    fd = np.array([(cost(se3_exp(e) @ T)[0] - cost(se3_exp(-e) @ T)[0]) / (2 * eps) for e in np.eye(6) * eps])
     np.testing.assert_allclose(fd, g, atol=1e-6 + 1e-3 * np.abs(g).max())
 
 

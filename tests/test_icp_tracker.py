@@ -13,9 +13,11 @@ import re
 import numpy as np
 import pytest
 
-from tasks.tracking import icp_kernels as K
+from tasks.tracking import icp_kernels as K, icp_photometric as P
 from tasks.geometry.camera import PinholeCamera
-from tasks.tracking.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
+from tasks.tracking.icp_params import ICPParams
+from tasks.tracking.icp_registration import se3_exp
+from tasks.tracking.icp_tracker import ICPTracker, track_icp
 from tests.scenes import box_room_scene, look_at, render_depth
 
 CAM = PinholeCamera(640, 480, 525.0, 525.0, 319.5, 239.5).scaled(320, 240)
@@ -171,11 +173,11 @@ def test_normal_equations_are_the_gradient(sequence, photometric):
     s, r = src.levels[0], ref.levels[0]
     rows = np.empty((s.V.shape[0], K.NSUM))
     T0 = np.linalg.inv(trajectory()[0]) @ trajectory()[3]
-    T0 = _se3_exp(np.array([0.003, -0.002, 0.001, 0.002, 0.001, -0.003])) @ T0
+    T0 = se3_exp(np.array([0.003, -0.002, 0.001, 0.002, 0.001, -0.003])) @ T0
 
     def normal_equations(T):
         if photometric:
-            K.photometric_normal_equations(
+            P.photometric_normal_equations(
                 s.V, s.I, r.V, r.I, r.Gx, r.Gy, r.fx, r.fy, r.cx, r.cy, T, 0.05, 1e9, 0.0, 1, rows
             )
         else:
@@ -191,8 +193,8 @@ def test_normal_equations_are_the_gradient(sequence, photometric):
     for k in range(6):
         e = np.zeros(6)
         e[k] = eps
-        ep = normal_equations(_se3_exp(e) @ T0)[2][0]
-        em = normal_equations(_se3_exp(-e) @ T0)[2][0]
+        ep = normal_equations(se3_exp(e) @ T0)[2][0]
+        em = normal_equations(se3_exp(-e) @ T0)[2][0]
         fd[k] = (ep - em) / (4 * eps)  # d(1/2 sum w r^2)
     cos = fd @ g / np.linalg.norm(fd) / np.linalg.norm(g)
     assert cos > 0.99, (fd, g)

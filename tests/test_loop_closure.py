@@ -8,7 +8,9 @@ odometry (the tracked keyframe poses): each relative motion is perturbed by ~1 c
 import numpy as np
 import pytest
 
-from tasks.tracking.icp_tracker import ICPParams, ICPTracker, _se3_exp, track_icp
+from tasks.tracking.icp_params import ICPParams
+from tasks.tracking.icp_registration import se3_exp
+from tasks.tracking.icp_tracker import ICPTracker, track_icp
 from tasks.tracking.loop_closure import (
     LoopClosureParams, close_loops, correct_poses, information_matrix, optimise_pose_graph, verify_loop,
 )  # fmt: skip
@@ -33,7 +35,7 @@ def drifted(gt, seed=0, trans_m=0.01, rot_deg=0.5):
     rng = np.random.default_rng(seed)
     out = [gt[0]]
     for k in range(1, len(gt)):
-        noise = _se3_exp(np.r_[rng.normal(0, trans_m, 3), np.radians(rng.normal(0, rot_deg, 3))])
+        noise = se3_exp(np.r_[rng.normal(0, trans_m, 3), np.radians(rng.normal(0, rot_deg, 3))])
         out.append(out[-1] @ np.linalg.inv(gt[k - 1]) @ gt[k] @ noise)
     return np.stack(out)
 
@@ -66,7 +68,7 @@ def test_a_wrong_loop_candidate_fails_icp_verification(keyframes):
     assert T is None and why
     # The true relative pose of a real loop is confirmed, to the millimetre.
     T_true = np.linalg.inv(gt[0]) @ gt[16]
-    T_guess = T_true @ _se3_exp(np.array([0.02, -0.01, 0.01, 0.01, 0.0, -0.01]))
+    T_guess = T_true @ se3_exp(np.array([0.02, -0.01, 0.01, 0.01, 0.0, -0.01]))
     T, why = verify_loop(pyramids[16], pyramids[0], T_guess, tracker.register, ON)
     assert why == "" and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.002
 
@@ -88,9 +90,9 @@ def test_pose_graph_prunes_a_false_loop_edge(keyframes):
 
 def test_frames_move_with_their_keyframe():
     rng = np.random.default_rng(1)
-    old = np.stack([_se3_exp(rng.normal(0, 0.3, 6)) for _ in range(3)])
-    new = np.stack([_se3_exp(rng.normal(0, 0.3, 6)) for _ in range(3)])
-    frames = np.stack([old[1] @ _se3_exp(rng.normal(0, 0.05, 6)), np.full((4, 4), np.nan), old[2]])
+    old = np.stack([se3_exp(rng.normal(0, 0.3, 6)) for _ in range(3)])
+    new = np.stack([se3_exp(rng.normal(0, 0.3, 6)) for _ in range(3)])
+    frames = np.stack([old[1] @ se3_exp(rng.normal(0, 0.05, 6)), np.full((4, 4), np.nan), old[2]])
     out = correct_poses(frames, np.array([1, -1, 2]), old, new)
     # The pose relative to the keyframe is kept; a frame without keyframe keeps its pose.
     np.testing.assert_allclose(np.linalg.inv(new[1]) @ out[0], np.linalg.inv(old[1]) @ frames[0], atol=1e-12)

@@ -30,10 +30,10 @@ def _dispatchers(module):
 def test_parallel_kernels_use_no_value_changing_fastmath():
     from tasks.geometry import depth_kernels
     from tasks.segmentation import geometric_segmentation
-    from tasks.tracking import icp_frames, icp_kernels, icp_tracker
+    from tasks.tracking import icp_frames, icp_kernels, icp_photometric, icp_registration
 
     checked = 0
-    for module in (icp_kernels, icp_frames, icp_tracker, depth_kernels, geometric_segmentation):
+    for module in (icp_kernels, icp_photometric, icp_frames, icp_registration, depth_kernels, geometric_segmentation):
         for name, f in _dispatchers(module).items():
             if not f.targetoptions.get("parallel"):
                 continue
@@ -90,7 +90,8 @@ _TRACK = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from tasks.tracking.icp_tracker import ICPParams, track_icp
+    from tasks.tracking.icp_params import ICPParams
+    from tasks.tracking.icp_tracker import track_icp
     from tests.scenes import box_room_scene
     from tests.test_icp_tracker import CAM, render_rgbd, trajectory
 
@@ -124,15 +125,16 @@ _WARM_UP = textwrap.dedent(
     """
     import json, sys
     from numba.core.registry import CPUDispatcher
-    from tasks.tracking import icp_frames, icp_kernels, icp_structure, icp_tracker
+    from tasks.tracking import icp_frames, icp_kernels, icp_photometric, icp_registration, icp_structure
     from tasks.geometry.camera import PinholeCamera
-    from tasks.tracking.icp_tracker import ICPParams, track_icp
+    from tasks.tracking.icp_params import ICPParams
+    from tasks.tracking.icp_tracker import track_icp
     from tasks.tracking.icp_warmup import warm_up
     from tests.scenes import box_room_scene
     from tests.test_icp_tracker import CAM, render_rgbd, trajectory
 
     def signatures():
-        mods = (icp_frames, icp_kernels, icp_structure, icp_tracker)
+        mods = (icp_frames, icp_kernels, icp_photometric, icp_registration, icp_structure)
         return {f"{m.__name__}.{n}": len(f.signatures) for m in mods for n, f in vars(m).items()
                 if isinstance(f, CPUDispatcher)}
 

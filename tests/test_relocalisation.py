@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from tasks.tracking import relocalisation as R
-from tasks.tracking.icp_tracker import ICPParams, ICPTracker, track_icp
+from tasks.tracking.icp_params import ICPParams
+from tasks.tracking.icp_tracker import ICPTracker, track_icp
 from tasks.metrics.trajectory import absolute_trajectory_error
 from tests.scenes import box_room_scene, look_at, render_depth
 from tests.test_icp_tracker import CAM, relative_errors

@@ -1,6 +1,8 @@
 """Numba kernels of the ICP tracker (``tasks.tracking.icp_tracker``): per-row sums of the Gauss-Newton
-normal equations of point-to-plane ICP and of the optional photometric term. The kernels that
-build the frame pyramid are in ``tasks.tracking.icp_frames``.
+normal equations of point-to-plane ICP, a whole Gauss-Newton level in one call, and the small
+6x6 / SE(3) helpers of the registration. The optional photometric term's kernel is in
+``tasks.tracking.icp_photometric``; the kernels that build the frame pyramid are in
+``tasks.tracking.icp_frames``.
 
 Conventions: ``tasks.geometry.camera`` (pixel centres at integer coordinates, z-depth in metres, 0 =
 invalid). Vertex maps are (H, W, 3) float32 camera-frame points with z = 0 where invalid; normal
@@ -210,136 +212,6 @@ def _sum_row(J, k, out):
     out[31] = srr
 
 
-
-@njit(parallel=True, **PAR_OPTS)
-def photometric_normal_equations(
-    srcV, srcI, refV, refI, refGx, refGy, fx, fy, cx, cy, T, max_depth_diff, huber, min_gradient, stride, rows_out
-):
-    """Per-row sums of the photometric normal equations for ``T`` (source -> reference 4x4).
-
-    Residual r = I_ref(pi(q)) - I_src(p), bilinear in the reference, with q = T p and pi the
-    projection; Jacobian for the left update xi = (translation, rotation): grad I_ref . d pi / d q
-    . [I | -[q]x]. Occluded or disoccluded pairs (reference depth at the nearest pixel more than
-    ``max_depth_diff`` from q_z) and pixels with a reference gradient below ``min_gradient`` are
-    skipped. Huber weight on r with threshold ``huber`` (intensity units, [0, 1]).
-    """
-    H, W = refI.shape
-    hs, ws = srcV.shape[0], srcV.shape[1]
-    r00, r01, r02, t0 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
-    r10, r11, r12, t1 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
-    r20, r21, r22, t2 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
-    nrows = rows_out.shape[0]
-    g2min = min_gradient * min_gradient
-    for row in prange(nrows):
-        h00 = h01 = h02 = h03 = h04 = h05 = h11 = h12 = h13 = h14 = h15 = 0.0
-        h22 = h23 = h24 = h25 = h33 = h34 = h35 = h44 = h45 = h55 = 0.0
-        g0 = g1 = g2 = g3 = g4 = g5 = 0.0
-        swrr = nin = sw = ntried = srr = nover = 0.0
-        v = row * stride
-        if v < hs:
-            for u in range(0, ws, stride):
-                pz = srcV[v, u, 2]
-                if pz <= 0.0:
-                    continue
-                ntried += 1.0
-                px = srcV[v, u, 0]
-                py = srcV[v, u, 1]
-                qx = r00 * px + r01 * py + r02 * pz + t0
-                qy = r10 * px + r11 * py + r12 * pz + t1
-                qz = r20 * px + r21 * py + r22 * pz + t2
-                if qz <= 1e-6:
-                    continue
-                iz = 1.0 / qz
-                fu = fx * qx * iz + cx
-                fv = fy * qy * iz + cy
-                if fu < 0.0 or fv < 0.0 or fu >= W - 1 or fv >= H - 1:
-                    continue
-                iu = int(fu)
-                iv = int(fv)
-                au = fu - iu
-                av = fv - iv
-                nu = int(fu + 0.5)
-                nv = int(fv + 0.5)
-                zr = refV[nv, nu, 2]
-                if zr <= 0.0:
-                    continue
-                nover += 1.0
-                if abs(zr - qz) > max_depth_diff:
-                    continue
-                w00 = (1.0 - au) * (1.0 - av)
-                w01 = au * (1.0 - av)
-                w10 = (1.0 - au) * av
-                w11 = au * av
-                ir = w00 * refI[iv, iu] + w01 * refI[iv, iu + 1] + w10 * refI[iv + 1, iu] + w11 * refI[iv + 1, iu + 1]
-                gx = w00 * refGx[iv, iu] + w01 * refGx[iv, iu + 1] + w10 * refGx[iv + 1, iu] + w11 * refGx[iv + 1, iu + 1]
-                gy = w00 * refGy[iv, iu] + w01 * refGy[iv, iu + 1] + w10 * refGy[iv + 1, iu] + w11 * refGy[iv + 1, iu + 1]
-                if gx * gx + gy * gy < g2min:
-                    continue
-                r = ir - srcI[v, u]
-                # d r / d q = grad . d pi / d q
-                dx = gx * fx * iz
-                dy = gy * fy * iz
-                dz = -(dx * qx + dy * qy) * iz
-                j0 = dx
-                j1 = dy
-                j2 = dz
-                j3 = qy * dz - qz * dy
-                j4 = qz * dx - qx * dz
-                j5 = qx * dy - qy * dx
-                w = 1.0
-                ar = abs(r)
-                if ar > huber:
-                    w = huber / ar
-                wj0 = w * j0
-                wj1 = w * j1
-                wj2 = w * j2
-                wj3 = w * j3
-                wj4 = w * j4
-                wj5 = w * j5
-                h00 += wj0 * j0; h01 += wj0 * j1; h02 += wj0 * j2; h03 += wj0 * j3; h04 += wj0 * j4; h05 += wj0 * j5
-                h11 += wj1 * j1; h12 += wj1 * j2; h13 += wj1 * j3; h14 += wj1 * j4; h15 += wj1 * j5
-                h22 += wj2 * j2; h23 += wj2 * j3; h24 += wj2 * j4; h25 += wj2 * j5
-                h33 += wj3 * j3; h34 += wj3 * j4; h35 += wj3 * j5
-                h44 += wj4 * j4; h45 += wj4 * j5
-                h55 += wj5 * j5
-                g0 += wj0 * r; g1 += wj1 * r; g2 += wj2 * r; g3 += wj3 * r; g4 += wj4 * r; g5 += wj5 * r
-                swrr += w * r * r; nin += 1.0; sw += w; srr += r * r
-        out = rows_out[row]
-        out[0] = h00
-        out[1] = h01
-        out[2] = h02
-        out[3] = h03
-        out[4] = h04
-        out[5] = h05
-        out[6] = h11
-        out[7] = h12
-        out[8] = h13
-        out[9] = h14
-        out[10] = h15
-        out[11] = h22
-        out[12] = h23
-        out[13] = h24
-        out[14] = h25
-        out[15] = h33
-        out[16] = h34
-        out[17] = h35
-        out[18] = h44
-        out[19] = h45
-        out[20] = h55
-        out[21] = g0
-        out[22] = g1
-        out[23] = g2
-        out[24] = g3
-        out[25] = g4
-        out[26] = g5
-        out[27] = swrr
-        out[28] = nin
-        out[29] = sw
-        out[30] = ntried
-        out[31] = srr
-        out[32] = nover
-
-
 @njit(**OPTS)
 def unpack_normal_equations(rows):
     """(H 6x6, g (6,), stats (6,)) from the per-row sums: stats = (sum w r^2, inliers, sum w,
@@ -369,7 +241,7 @@ def unpack_normal_equations(rows):
 @njit(**OPTS)
 def se3_exp_left(xi, T):
     """exp(xi) @ T for a twist xi = (translation, rotation) (the left update of the kernels), the
-    same formula as ``tasks.tracking.icp_tracker._se3_exp``."""
+    same formula as ``tasks.tracking.icp_registration.se3_exp``."""
     vx, vy, vz, wx, wy, wz = xi[0], xi[1], xi[2], xi[3], xi[4], xi[5]
     th2 = wx * wx + wy * wy + wz * wz
     th = np.sqrt(th2)

@@ -226,3 +226,27 @@ def correct_poses(poses: np.ndarray, anchors: np.ndarray, old_keyframes: np.ndar
     has = anchors >= 0
     out[has] = np.einsum("nij,njl->nil", delta[anchors[has]], poses[has])
     return out
+
+
+def close_tracked_loops(
+    keyframes: Sequence, poses: np.ndarray, anchors: np.ndarray, register: Callable, params: LoopClosureParams,
+    num_threads: int,
+) -> tuple[np.ndarray, list, str]:
+    """After the last frame of a tracking run: (the frame ``poses`` corrected, the loops kept as
+    (earlier, later) keyframe frame indices, a note). ``keyframes``: the tracker's
+    (``tasks.tracking.icp_keyframes.Keyframe``: pose, pyramid, parent, frame); ``anchors[i]``:
+    frame i's keyframe; ``register`` and ``num_threads`` (numba's, set while it runs): the tracker's."""
+    import numba
+
+    old = np.stack([kf.pose for kf in keyframes])
+    before = numba.get_num_threads()
+    numba.set_num_threads(num_threads)
+    try:
+        lc = close_loops(old, [kf.pyramid for kf in keyframes], [kf.parent for kf in keyframes], register, params)
+    finally:
+        numba.set_num_threads(before)
+    poses = correct_poses(poses, anchors, old, lc.keyframe_poses)
+    loops = [(int(keyframes[a].frame), int(keyframes[b].frame)) for a, b in lc.kept]
+    note = (f"loop closure: {len(lc.candidates)} candidates, {len(lc.verified)} verified by ICP, "
+            f"{len(lc.kept)} kept by the pose graph")
+    return poses, loops, note

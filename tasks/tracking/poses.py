@@ -79,6 +79,53 @@ def openmp_threads(n: int) -> Iterator[None]:
         gomp.omp_set_num_threads(before)
 
 
+class _Odometry:
+    """Open3D's tensor multi-scale RGB-D odometry at ``params.scale`` of the input resolution."""
+
+    def __init__(self, camera: PinholeCamera, params: OdometryParams):
+        import open3d as o3d
+
+        self.o3d = o3d
+        odo = o3d.t.pipelines.odometry
+        self.method = {"hybrid": odo.Method.Hybrid, "point_to_plane": odo.Method.PointToPlane,
+                       "intensity": odo.Method.Intensity}[params.method]  # fmt: skip
+        self.criteria = [odo.OdometryConvergenceCriteria(int(n)) for n in params.iterations]
+        self.camera = camera
+        self.size = int(round(camera.width * params.scale)), int(round(camera.height * params.scale))
+        self.K = o3d.core.Tensor(camera.scaled(*self.size).K)
+        self.loss = odo.OdometryLossParams(depth_outlier_trunc=float(params.depth_outlier_trunc))
+        self.params = params
+
+    def image(self, color: np.ndarray, depth: np.ndarray):
+        """The frame as Open3D's RGBD image at the odometry's resolution."""
+        import cv2
+
+        o3d = self.o3d
+        if self.size != (self.camera.width, self.camera.height):
+            color = cv2.resize(color, self.size, interpolation=cv2.INTER_AREA)
+            depth = cv2.resize(depth, self.size, interpolation=cv2.INTER_NEAREST)
+        # Native byte order: Open3D rejects the explicit '<f' buffers that Zarr returns.
+        return o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(np.ascontiguousarray(color, dtype=np.uint8)),
+            o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
+        )
+
+    def register(self, img, ref_img, ref_pose: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, float]:
+        """(pose camera-to-world, fitness) of ``img`` registered to the reference from the
+        ``predicted`` pose; a NaN pose and fitness 0 where Open3D finds nothing to register."""
+        o3d = self.o3d
+        init = np.linalg.inv(ref_pose) @ predicted  # current -> reference
+        try:
+            res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                img, ref_img, self.K, o3d.core.Tensor(np.ascontiguousarray(init, dtype=np.float64)), 1.0,
+                self.params.depth_max, self.criteria, self.method, self.loss,
+            )  # fmt: skip
+        except RuntimeError:  # Open3D raises on a singular system (nothing to register)
+            return np.full((4, 4), np.nan), 0.0
+        T_ref_cur = res.transformation.numpy().astype(np.float64)
+        return ref_pose @ T_ref_cur, float(res.fitness)
+
+
 def track_rgbd_odometry(
     frames: Iterable[tuple[bool, np.ndarray, np.ndarray]],
     num_frames: int,
@@ -93,29 +140,7 @@ def track_rgbd_odometry(
     ``on_frame(i, pose, color, depth)`` (optional) gets each tracked frame as soon as its pose is
     known (the live mapping of ``tasks.mapping.live_fusion``).
     """
-    import cv2
-    import open3d as o3d
-
-    odo = o3d.t.pipelines.odometry
-    method = {"hybrid": odo.Method.Hybrid, "point_to_plane": odo.Method.PointToPlane, "intensity": odo.Method.Intensity}[
-        params.method
-    ]
-    criteria = [odo.OdometryConvergenceCriteria(int(n)) for n in params.iterations]
-    w, h = int(round(camera.width * params.scale)), int(round(camera.height * params.scale))
-    cam = camera.scaled(w, h)
-    K = o3d.core.Tensor(cam.K)
-    loss = odo.OdometryLossParams(depth_outlier_trunc=float(params.depth_outlier_trunc))
-
-    def rgbd(color: np.ndarray, depth: np.ndarray):
-        if (w, h) != (camera.width, camera.height):
-            color = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
-            depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
-        # Native byte order: Open3D rejects the explicit '<f' buffers that Zarr returns.
-        return o3d.t.geometry.RGBDImage(
-            o3d.t.geometry.Image(np.ascontiguousarray(color, dtype=np.uint8)),
-            o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
-        )
-
+    odometry = _Odometry(camera, params)
     poses = np.full((num_frames, 4, 4), np.nan)
     lost = np.zeros(num_frames, bool)
     seconds = np.zeros(num_frames)
@@ -127,21 +152,12 @@ def track_rgbd_odometry(
         for i, (valid, color, depth) in enumerate(frames):
             t0 = time.perf_counter()
             if valid:
-                img = rgbd(color, depth)
+                img = odometry.image(color, depth)
                 if ref_img is None:
                     pose, fit = np.eye(4), 1.0
                 else:
                     predicted = prev_pose @ velocity
-                    init = np.linalg.inv(ref_pose) @ predicted  # current -> reference
-                    try:
-                        res = odo.rgbd_odometry_multi_scale(
-                            img, ref_img, K, o3d.core.Tensor(np.ascontiguousarray(init, dtype=np.float64)), 1.0,
-                            params.depth_max, criteria, method, loss,
-                        )  # fmt: skip
-                        T_ref_cur = res.transformation.numpy().astype(np.float64)
-                        pose, fit = ref_pose @ T_ref_cur, float(res.fitness)
-                    except RuntimeError:  # Open3D raises on a singular system (nothing to register)
-                        pose, fit = np.full((4, 4), np.nan), 0.0
+                    pose, fit = odometry.register(img, ref_img, ref_pose, predicted)
                     jump = np.linalg.norm(pose[:3, 3] - predicted[:3, 3]) if np.all(np.isfinite(pose)) else np.inf
                     if fit < params.min_fitness or jump > params.max_jump_m:
                         # Lost: keep the prediction and flag it (never silently wrong: the flag reaches
@@ -153,13 +169,7 @@ def track_rgbd_odometry(
                     velocity = np.linalg.inv(prev_pose) @ pose
                 elif lost[i]:
                     velocity = np.eye(4)
-                rel = np.linalg.inv(ref_pose) @ pose if ref_pose is not None else None
-                if (
-                    rel is None
-                    or streak >= params.reanchor_after
-                    or (not lost[i] and np.linalg.norm(rel[:3, 3]) > params.keyframe_translation_m)
-                    or (not lost[i] and rotation_deg(rel) > params.keyframe_rotation_deg)
-                ):
+                if _new_reference(ref_pose, pose, bool(lost[i]), streak, params):
                     ref_img, ref_pose = img, pose
                 poses[i], fitness[i], prev_pose = pose, fit, pose
             seconds[i] = time.perf_counter() - t0
@@ -170,6 +180,17 @@ def track_rgbd_odometry(
     if ref_img is None:
         raise ValueError("tracking: the sequence has no valid frame to start from")
     return TrackingResult(poses, lost, seconds, fitness)
+
+
+def _new_reference(ref_pose: Optional[np.ndarray], pose: np.ndarray, lost: bool, streak: int,
+                   params: OdometryParams) -> bool:
+    """Whether the frame at ``pose`` becomes the reference: the first one, after ``reanchor_after``
+    lost frames in a row, or a tracked frame that moved or turned far enough from the reference."""
+    if ref_pose is None or streak >= params.reanchor_after:
+        return True
+    rel = np.linalg.inv(ref_pose) @ pose
+    return not lost and (np.linalg.norm(rel[:3, 3]) > params.keyframe_translation_m
+                         or rotation_deg(rel) > params.keyframe_rotation_deg)
 
 
 def poses_from_trajectory(
