@@ -201,6 +201,73 @@ def _label_image(store: C.FileStore, name: str, cam: PinholeCamera) -> np.ndarra
 
 
 # ----------------------------------------------------------------------------- open
+@dataclass
+class _Layout:
+    """What a scene's frames are made of, read from the ``.sens`` header or the exported folders:
+    colour and depth intrinsics (3x3 or 4x4), extrinsics (4x4, rig base <- camera), image sizes,
+    the depth scale (raw units per metre), the frame numbers, their timestamps, where they are
+    read from, and the ``.sens`` index (None for exported folders)."""
+
+    K_c: np.ndarray
+    K_d: np.ndarray
+    E_c: np.ndarray
+    E_d: np.ndarray
+    color_size: tuple[int, int]
+    depth_size: tuple[int, int]
+    scale: float
+    numbers: np.ndarray
+    stamps: np.ndarray
+    where: str
+    sens: Optional[SensIndex] = None
+
+
+def _sens_layout(sens_files: list[Path], scene_dir: Path, name: str, depth_scale: Optional[float]) -> _Layout:
+    if not sens_files:
+        raise FileNotFoundError(f"scannet/{name}: no .sens file in {scene_dir}")
+    idx = read_sens_index(sens_files[0])
+    numbers = np.arange(len(idx.offsets))
+    stamps = idx.timestamps_depth.astype(np.float64) * 1e-6
+    if len(stamps) and not np.any(stamps):
+        stamps = numbers / C.DEFAULT_FPS
+    return _Layout(idx.intrinsic_color, idx.intrinsic_depth, idx.extrinsic_color, idx.extrinsic_depth, idx.color_size,
+                   idx.depth_size, depth_scale or idx.depth_shift, numbers, stamps, str(idx.path), idx)
+
+
+def _exported_layout(scene_dir: Path, name: str, depth_scale: Optional[float]) -> _Layout:
+    intr, info = scene_dir / "intrinsic", _scene_info(scene_dir, name)
+    K_c, K_d = _read_matrix(intr / "intrinsic_color.txt"), _read_matrix(intr / "intrinsic_depth.txt")
+    E_c = _read_matrix(intr / "extrinsic_color.txt") if (intr / "extrinsic_color.txt").is_file() else np.eye(4)
+    E_d = _read_matrix(intr / "extrinsic_depth.txt") if (intr / "extrinsic_depth.txt").is_file() else np.eye(4)
+    numbers = np.asarray(sorted(n for n in map(C.numeric_stem, C.FileStore(scene_dir / "color").names()) if n is not None), np.int64)
+    scale = depth_scale or 1000.0
+    if "colorWidth" in info:
+        cw, ch, dw, dh = (int(info[k]) for k in ("colorWidth", "colorHeight", "depthWidth", "depthHeight"))
+    elif len(numbers):  # sizes from the first frame's images
+        ch, cw = read_color(scene_dir / "color" / f"{numbers[0]}.jpg").shape[:2]
+        dh, dw = read_depth(scene_dir / "depth" / f"{numbers[0]}.png", scale).shape
+    else:
+        cw = ch = dw = dh = 1
+    return _Layout(K_c, K_d, E_c, E_d, (cw, ch), (dw, dh), scale, numbers, numbers / C.DEFAULT_FPS, str(scene_dir))
+
+
+def _label_sources(root: Path, scene_dir: Path, name: str, labels: Optional[bool], label_map: Optional[str | Path]):
+    """(label map or None, label store, instance store, use labels, use instances) of a scene;
+    ``labels`` and ``label_map`` as in ``open_scannet``."""
+    map_path = Path(label_map) if label_map is not None else _find_label_map(root, scene_dir)
+    lmap = read_scannet_label_map(map_path) if map_path is not None and map_path.is_file() else None
+    if label_map is not None and lmap is None:
+        raise FileNotFoundError(f"{label_map}: ScanNet label map not found")
+    lab_store = C.FileStore(scene_dir / "label-filt", scene_dir / f"{name}_2d-label-filt.zip")
+    inst_store = C.FileStore(scene_dir / "instance-filt", scene_dir / f"{name}_2d-instance-filt.zip")
+    use_labels = labels is not False and lab_store.exists() and lmap is not None
+    if labels and not use_labels:
+        raise FileNotFoundError(
+            f"scannet/{name}: labels=True but " + ("no label-filt/ images" if not lab_store.exists() else f"no {LABEL_MAP_NAME} found (pass label_map=)")
+        )  # fmt: skip
+    use_inst = labels is not False and inst_store.exists()
+    return lmap, lab_store, inst_store, use_labels, use_inst
+
+
 def open_scannet(
     root: str | Path,
     scene: Optional[str] = None,
@@ -229,50 +296,14 @@ def open_scannet(
         source = "exported" if (scene_dir / "color").is_dir() else "sens" if sens_files else "exported"
     if source not in ("exported", "sens"):
         raise ValueError(f"scannet: source must be 'auto', 'exported' or 'sens', got {source!r}")
-    map_path = Path(label_map) if label_map is not None else _find_label_map(root, scene_dir)
-    lmap = read_scannet_label_map(map_path) if map_path is not None and map_path.is_file() else None
-    if label_map is not None and lmap is None:
-        raise FileNotFoundError(f"{label_map}: ScanNet label map not found")
-    lab_store = C.FileStore(scene_dir / "label-filt", scene_dir / f"{name}_2d-label-filt.zip")
-    inst_store = C.FileStore(scene_dir / "instance-filt", scene_dir / f"{name}_2d-instance-filt.zip")
-    use_labels = labels is not False and lab_store.exists() and lmap is not None
-    if labels and not use_labels:
-        raise FileNotFoundError(
-            f"scannet/{name}: labels=True but " + ("no label-filt/ images" if not lab_store.exists() else f"no {LABEL_MAP_NAME} found (pass label_map=)")
-        )  # fmt: skip
-    use_inst = labels is not False and inst_store.exists()
-
-    if source == "sens":
-        if not sens_files:
-            raise FileNotFoundError(f"scannet/{name}: no .sens file in {scene_dir}")
-        idx = read_sens_index(sens_files[0])
-        K_c, K_d, E_c, E_d = idx.intrinsic_color, idx.intrinsic_depth, idx.extrinsic_color, idx.extrinsic_depth
-        (cw, ch), (dw, dh) = idx.color_size, idx.depth_size
-        scale = depth_scale or idx.depth_shift
-        numbers = np.arange(len(idx.offsets))
-        stamps = idx.timestamps_depth.astype(np.float64) * 1e-6
-        if len(stamps) and not np.any(stamps):
-            stamps = numbers / C.DEFAULT_FPS
-        where = str(idx.path)
-    else:
-        intr, info = scene_dir / "intrinsic", _scene_info(scene_dir, name)
-        K_c, K_d = _read_matrix(intr / "intrinsic_color.txt"), _read_matrix(intr / "intrinsic_depth.txt")
-        E_c = _read_matrix(intr / "extrinsic_color.txt") if (intr / "extrinsic_color.txt").is_file() else np.eye(4)
-        E_d = _read_matrix(intr / "extrinsic_depth.txt") if (intr / "extrinsic_depth.txt").is_file() else np.eye(4)
-        numbers = np.asarray(sorted(n for n in map(C.numeric_stem, C.FileStore(scene_dir / "color").names()) if n is not None), np.int64)
-        scale = depth_scale or 1000.0
-        stamps = numbers / C.DEFAULT_FPS
-        where = str(scene_dir)
-        if "colorWidth" in info:
-            cw, ch, dw, dh = (int(info[k]) for k in ("colorWidth", "colorHeight", "depthWidth", "depthHeight"))
-        elif len(numbers):  # sizes from the first frame's images
-            ch, cw = read_color(scene_dir / "color" / f"{numbers[0]}.jpg").shape[:2]
-            dh, dw = read_depth(scene_dir / "depth" / f"{numbers[0]}.png", scale).shape
-        else:
-            cw = ch = dw = dh = 1
-    color_cam, depth_cam = C.override_cameras(PinholeCamera.from_K(K_c, cw, ch), PinholeCamera.from_K(K_d, dw, dh), intrinsics)
-    depth_to_color = C.registered_or_none(np.linalg.inv(E_c) @ E_d)
-    depth_pose = C.registered_or_none(E_d)  # the poses are of the rig's base frame
+    lmap, lab_store, inst_store, use_labels, use_inst = _label_sources(root, scene_dir, name, labels, label_map)
+    lay = _sens_layout(sens_files, scene_dir, name, depth_scale) if source == "sens" else _exported_layout(
+        scene_dir, name, depth_scale)
+    idx, scale, numbers = lay.sens, lay.scale, lay.numbers
+    color_cam, depth_cam = C.override_cameras(PinholeCamera.from_K(lay.K_c, *lay.color_size),
+                                              PinholeCamera.from_K(lay.K_d, *lay.depth_size), intrinsics)
+    depth_to_color = C.registered_or_none(np.linalg.inv(lay.E_c) @ lay.E_d)
+    depth_pose = C.registered_or_none(lay.E_d)  # the poses are of the rig's base frame
 
     def load_raw(k: int) -> Frame:
         n = int(numbers[k])
@@ -295,8 +326,8 @@ def open_scannet(
 
     has_mesh = any((scene_dir / f"{name}_vh_clean_2{s}.ply").is_file() for s in ("", ".labels"))
     return C.make_sequence(
-        dataset="scannet", name=name, source=where, color_camera=color_cam, depth_camera=depth_cam,
-        timestamps=stamps, load_raw=load_raw, stride=stride, max_frames=max_frames, max_depth=max_depth,
+        dataset="scannet", name=name, source=lay.where, color_camera=color_cam, depth_camera=depth_cam,
+        timestamps=lay.stamps, load_raw=load_raw, stride=stride, max_frames=max_frames, max_depth=max_depth,
         depth_to_color=depth_to_color, has_poses=True, has_labels=use_labels,
         load_ground_truth=(lambda: read_scannet_ground_truth(scene_dir, name, lmap)) if has_mesh else None,
     )  # fmt: skip
