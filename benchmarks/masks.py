@@ -50,7 +50,8 @@ from tasks.metrics.masks import ConsistencyParams, ConsistencyTracker, MaskScore
 from tasks.segmentation.segmenter_sim import DEFAULT_STRENGTH, SimulatedParams  # noqa: E402
 from tasks.segmentation.segmenter_sim import VERSION as SIM_VERSION  # noqa: E402
 from tasks.segmentation.segmenters import SimulatedSegmenter, filter_segmentation, from_ground_truth  # noqa: E402
-from tasks.segmentation.semantic_map import PropagationParams, propagate  # noqa: E402
+from tasks.segmentation.semantic_map import propagate  # noqa: E402
+from tasks.segmentation.semantic_objects import PropagationParams  # noqa: E402
 from tasks.metrics.semantic import confusion_matrix, miou, sum_confusions  # noqa: E402
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence  # noqa: E402
 from tasks.mapping.tsdf_mesh import TSDFParams, fuse_tsdf  # noqa: E402

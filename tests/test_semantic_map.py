@@ -10,8 +10,8 @@ from tasks.segmentation.geometric_segmentation import GeometricSegParams, segmen
 from tasks.segmentation.labels import NYU40_ID as L
 from tasks.segmentation.segmenter_sim import SimulatedParams
 from tasks.segmentation.segmenters import SegmentationResult, SimulatedSegmenter, filter_segmentation, from_ground_truth
-from tasks.segmentation.semantic_map import (PropagationParams, SemanticObjectMap, pack_keys, pixel_voxel_keys, propagate,
-                                unpack_keys)
+from tasks.segmentation.semantic_map import SemanticObjectMap, propagate
+from tasks.segmentation.semantic_objects import PropagationParams, pack_keys, pixel_voxel_keys, unpack_keys
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence
 
 CAM = PinholeCamera(160, 120, 131.25, 131.25, 79.5, 59.5)

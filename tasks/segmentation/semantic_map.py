@@ -62,8 +62,8 @@ import numpy as np
 
 from tasks.geometry.camera import PinholeCamera, check_pose
 from tasks.segmentation.segmenters import SegmentationResult
-from tasks.segmentation.semantic_objects import (ConsistentMasks, MapObject, PropagationParams, pack_keys,  # noqa: F401
-                                    pixel_voxel_keys, unpack_keys)
+from tasks.segmentation.semantic_objects import (ConsistentMasks, MapObject, PropagationParams, evidence_log_odds,
+                                                 pixel_voxel_keys, update_posterior)
 from tasks.segmentation.view_quality import partial_view_scores
 
 VERSION = "3"  # 3: fill_from_map on by default
@@ -263,8 +263,8 @@ class SemanticObjectMap:
         o = cand[0]
         if o.label == c:
             self._reconfirm(o, p)
-        o.evidence[c] = o.evidence.get(c, 0.0) + self._log_odds(p)
-        self._posterior(o)
+        o.evidence[c] = o.evidence.get(c, 0.0) + evidence_log_odds(p, self.params.num_classes)
+        update_posterior(o, self.params.num_classes)
         self._extend(o, keys, mask)
         if o.label == c:
             return c, o.id, max(p, o.probability), "matched"
@@ -314,8 +314,8 @@ class SemanticObjectMap:
         o = MapObject(self._next_id, c, p, self.params.initial_weight, self._segment_keys(keys, mask),
                       self.keyframes_seen)
         if self.params.rule == "evidence":
-            o.evidence[c] = self._log_odds(p)
-            self._posterior(o)
+            o.evidence[c] = evidence_log_odds(p, self.params.num_classes)
+            update_posterior(o, self.params.num_classes)
         self._next_id += 1
         return o
 
@@ -330,20 +330,6 @@ class SemanticObjectMap:
             o.weight = min(P.max_weight, o.weight + P.weight_up)
             o.confirmations += 1
 
-    def _log_odds(self, p: float) -> float:
-        """Naive Bayes: a view of class c with reliability r says c with probability r and each
-        of the other C - 1 classes with (1 - r) / (C - 1); against an unseen class only c moves."""
-        C = self.params.num_classes
-        r = float(np.clip(p, 0.05, 0.99))
-        return float(np.log(r * (C - 1) / (1.0 - r)))
-
-    def _posterior(self, o: MapObject) -> None:
-        top = max(o.evidence.values())
-        unseen = max(self.params.num_classes - len(o.evidence), 0)
-        z = sum(np.exp(e - top) for e in o.evidence.values()) + unseen * np.exp(-top)
-        o.label = int(max(o.evidence, key=lambda k: (o.evidence[k], -k)))
-        o.probability = float(1.0 / z)
-
     def _merge(self, keep: MapObject, other: MapObject) -> None:
         keep.keys = np.union1d(keep.keys, other.keys)
         for k, e in other.evidence.items():
@@ -353,7 +339,7 @@ class SemanticObjectMap:
         keep.confirmations += other.confirmations
         keep.conflicts += other.conflicts
         if keep.evidence:
-            self._posterior(keep)
+            update_posterior(keep, self.params.num_classes)
 
     def _fill(self, v: _View, labels, instances, probability) -> int:
         """Unlabelled pixels in a confident object's re-projection o_i^rp take its class (the most

@@ -115,6 +115,24 @@ class MapObject:
         return (unpack_keys(self.keys).astype(np.float64) + 0.5) * voxel_size_m
 
 
+def evidence_log_odds(p: float, num_classes: int) -> float:
+    """The log-odds a view of class c with reliability ``p`` adds to c (rule "evidence"). Naive
+    Bayes: such a view says c with probability r and each of the other C - 1 classes with
+    (1 - r) / (C - 1); against an unseen class only c moves."""
+    C = num_classes
+    r = float(np.clip(p, 0.05, 0.99))
+    return float(np.log(r * (C - 1) / (1.0 - r)))
+
+
+def update_posterior(o: MapObject, num_classes: int) -> None:
+    """``o``'s class and probability from its evidence (the classes never seen at log-odds 0)."""
+    top = max(o.evidence.values())
+    unseen = max(num_classes - len(o.evidence), 0)
+    z = sum(np.exp(e - top) for e in o.evidence.values()) + unseen * np.exp(-top)
+    o.label = int(max(o.evidence, key=lambda k: (o.evidence[k], -k)))
+    o.probability = float(1.0 / z)
+
+
 @dataclass
 class ConsistentMasks:
     """One keyframe's consistent segmentation: ``labels`` (H, W) uint16 NYU40 (0 = unlabelled),
