@@ -82,6 +82,9 @@ def parse_args(argv=None):
     p.add_argument("--overrides", nargs="*", default=[], help="extra config overrides for every scene")
     p.add_argument("--lr-schedule", default=None, help="constant | poly | cosine (default: "
                    "conf/train.yaml's train.lr_schedule)")
+    p.add_argument("--class-balance", type=float, default=None,
+                   help="cross-entropy class weights frequency^-b (default: conf/train.yaml's "
+                        "train.class_balance); other than 0 adds -cb<b> to the folder")
     p.add_argument("--no-augment", action="store_true",
                    help="train without conf/train.yaml's train.augment (the runs before it)")
     p.add_argument("--out", default=os.path.join(ROOT, "outputs", "ablation"))
@@ -96,17 +99,23 @@ def train_variant(cfg, samples, preset: str, seed: int, args) -> str:
     schedule = args.lr_schedule or str(cfg.train.get("lr_schedule", "constant"))
     if schedule != "constant":
         suffix += f"-{schedule}{args.epochs}"
+    balance = (float(cfg.train.get("class_balance", 0.0)) if args.class_balance is None
+               else args.class_balance)
+    if balance:
+        suffix += f"-cb{balance:g}"
     folder = os.path.join(args.out, f"{preset}-seed{seed}{suffix}")
     path = os.path.join(folder, "model.pt")
     params = TrainParams(epochs=args.epochs, num_views=args.num_views, seed=seed,
                          lr=float(cfg.train.lr), momentum=float(cfg.train.momentum),
                          weight_decay=float(cfg.train.weight_decay), checkpoint_every=20,
-                         progress=False, augment=augment, lr_schedule=schedule)
+                         progress=False, augment=augment, lr_schedule=schedule,
+                         class_balance=balance)
     t0 = time.perf_counter()
     res = train(network_config(preset), samples, [], params, folder, resume=True)
     save_checkpoint(path, res.model, network_config(preset),
                     {"train_seeds": list(args.train_seeds), "seed": seed, "epochs": args.epochs,
-                     "augment": dataclasses.asdict(augment), "lr_schedule": schedule})
+                     "augment": dataclasses.asdict(augment), "lr_schedule": schedule,
+                     "class_balance": balance})
     print(f"  trained {preset} seed {seed}: final loss {res.metrics['train_loss'].iloc[-1]:.4f} "
           f"({time.perf_counter() - t0:.0f} s)", flush=True)
     return path

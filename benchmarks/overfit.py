@@ -19,6 +19,12 @@ flow, ``conf/train.yaml``):
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/overfit.py                 # 1 scene, 300 its
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/overfit.py --scenes 20 --iterations 200 \\
         --variants recipe no-aug balanced lr0.05 balanced-lr0.05 --no-label-check
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/overfit.py --scenes 20 --iterations 200 \\
+        --network small-3d small-const-3d --val-seeds 4000 4001 4002 --no-label-check
+
+``--network`` takes several presets of one voxel size (the scenes are built once); ``--val-seeds``
+adds eval-mode voxel mIoU and per-class IoU on those scenes (never the ablation's test seeds when
+selecting a recipe).
 
 A single scene reaching >= 0.95 voxel accuracy (``PASS``) means the network, the sparse U-Net's
 down/up-sampling and the targets are sound; a many-scene fit far below it is a budget / class
@@ -63,7 +69,10 @@ VARIANTS = {
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--network", default="small-3d", help="preset (a -3d one: the 3D branch alone)")
+    p.add_argument("--network", nargs="+", default=["small-3d"],
+                   help="presets of one voxel size (a -3d one: the 3D branch alone)")
+    p.add_argument("--val-seeds", type=int, nargs="*", default=[],
+                   help="held-out scenes scored after each fit (eval mode, voxel targets)")
     p.add_argument("--first-seed", type=int, default=1000, help="scenes first-seed ..")
     p.add_argument("--scenes", type=int, default=1)
     p.add_argument("--iterations", type=int, default=300)
@@ -138,18 +147,30 @@ def fit(network, samples, iterations: int, lr: float, aug: Augment, balance: flo
         result = train(network, samples, [], params, out, resume=False)
         table = result.metrics
     conf = evaluate(result.model, samples[:len(samples) // repeat], 0)
-    return table, conf, result.seconds
+    return table, conf, result.seconds, result.model
+
+
+def per_class_line(conf, counts) -> str:
+    iou = sm.iou_per_class(conf)
+    return ", ".join(f"{SHORT[i]} {v:.2f}" for i, v in enumerate(iou) if counts[i])
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(1)
-    network = network_config(args.network)
+    networks = [network_config(n) for n in args.network]
+    if len({n.sp_block.voxel_size for n in networks}) != 1:
+        raise SystemExit("--network: presets of one voxel size (the scenes are built once)")
     seeds = list(range(args.first_seed, args.first_seed + args.scenes))
     t0 = time.perf_counter()
-    samples = build(seeds, network)
+    samples = build(seeds, networks[0])
     print(f"{len(samples)} scene(s) {seeds[0]}..{seeds[-1]}: "
           f"{sum(len(s.voxels) for s in samples)} voxels ({time.perf_counter() - t0:.1f} s)")
+    t0 = time.perf_counter()
+    val = build(args.val_seeds, networks[0]) if args.val_seeds else []
+    if val:
+        print(f"val: {len(val)} scene(s) {args.val_seeds}: {sum(len(s.voxels) for s in val)} voxels "
+              f"({time.perf_counter() - t0:.1f} s)")
     counts = np.bincount(np.concatenate([s.targets[s.targets >= 0] for s in samples]),
                          minlength=20)
     print("voxel targets per class:", {SHORT[i]: int(c) for i, c in enumerate(counts) if c})
@@ -158,27 +179,39 @@ def main(argv=None) -> int:
         share = sum(a * n for a, n in agree) / max(sum(n for _, n in agree), 1)
         print(f"label check: {share:.4f} of {sum(n for _, n in agree)} voxels agree with the "
               "rendered ground-truth labels fused onto the mesh")
+    status = 0
+    for name, network in zip(args.network, networks):
+        status |= fit_network(name, network, samples, val, counts, args)
+    return status
+
+
+def fit_network(name: str, network, samples, val, counts, args) -> int:
+    """The reach check, the lr range test (``--lr-range``) and the fits of one preset."""
+    print(f"\n== {name}")
     print(f"reach check: logits on every input voxel: {reach_check(network, samples[0])}")
     if args.lr_range:
         print("lr range test (one SGD step each): lr  loss")
         for lr, loss in lr_range(network, samples):
             print(f"  {lr:9.2e}  {loss:8.4f}")
-    print(f"\nfit: {args.network}, {len(samples)} scene(s), ~{args.iterations} iterations")
+    print(f"\nfit: {name}, {len(samples)} scene(s), ~{args.iterations} iterations"
+          + (f"; val = seeds {args.val_seeds}" if val else ""))
     print("| variant | lr | augment | class_balance | loss first / last epoch | voxel acc | mIoU | "
-          "train s |")
-    print("|---|---|---|---|---|---|---|---|")
+          "val acc | val mIoU | train s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     status = 0
-    for name in args.variants:
-        lr, aug, bal = VARIANTS[name]
-        table, conf, secs = fit(network, samples, args.iterations, lr, aug, bal, args.seed)
+    for variant in args.variants:
+        lr, aug, bal = VARIANTS[variant]
+        table, conf, secs, model = fit(network, samples, args.iterations, lr, aug, bal, args.seed)
         acc, miou = sm.overall_accuracy(conf), sm.miou(conf)
-        print(f"| {name} | {lr} | {'rot+scale' if aug.geometric else 'none'} | {bal} | "
+        vconf = evaluate(model, val, 5) if val else None  # 5 spread views (3D alone: none)
+        vtext = (f"{sm.overall_accuracy(vconf):.3f} | {sm.miou(vconf):.3f}" if val else "- | -")
+        print(f"| {variant} | {lr} | {'rot+scale' if aug.geometric else 'none'} | {bal} | "
               f"{table.train_loss.iloc[0]:.3f} / {table.train_loss.iloc[-1]:.3f} | {acc:.3f} | "
-              f"{miou:.3f} | {secs:.0f} |", flush=True)
-        iou = sm.iou_per_class(conf)
-        print("    IoU: " + ", ".join(f"{SHORT[i]} {v:.2f}" for i, v in enumerate(iou)
-                                     if counts[i]))
-        if len(samples) == 1 and name == args.variants[0]:
+              f"{miou:.3f} | {vtext} | {secs:.0f} |", flush=True)
+        print("    train IoU: " + per_class_line(conf, counts))
+        if val:
+            print("    val IoU: " + per_class_line(vconf, counts), flush=True)
+        if len(samples) == 1 and variant == args.variants[0]:
             verdict = "PASS" if acc >= args.threshold else "FAIL"
             print(f"    one-scene overfit: {verdict} (voxel acc {acc:.3f}, threshold "
                   f"{args.threshold})")

@@ -9,7 +9,9 @@
 * ``tiny``: for tests and CPU training on a 2-core machine (48x64 images, 10 cm voxels);
 * ``small``: tiny's widths at 5 cm voxels and 120x160 images;
 * ``small-fine``: ``small`` with the finest-level route of the views on (``SPBlockConfig.fine_route``,
-  beyond the paper; ``checkpoints/synthetic_small.pt``);
+  beyond the paper); ``small-fine-pts`` reads the views at the mesh vertices there;
+* ``small-const``, ``small-fine-pts-const``: the same with ``MinkUNetConfig.constant_input`` (a
+  channel of ones beside the colour, so the 3D branch can learn from geometry);
 * a ``-3d`` suffix (``paper-3d``, ...) gives the same network's 3D branch alone (MinkUNet, no
   SP-Block), the ablation baseline.
 
@@ -158,11 +160,12 @@ class NetworkConfig:
 
 def _preset(name: str, unet: str, width: int, pyr: tuple, dot: tuple, voxel: float,
             image: tuple, in_channels: int = 3, num_classes: int = 20,
-            fine_route: str = "none", fine_init: float = 0.0, fine_sampling: str = "centre"
-            ) -> NetworkConfig:
+            fine_route: str = "none", fine_init: float = 0.0, fine_sampling: str = "centre",
+            constant_input: bool = False) -> NetworkConfig:
     return NetworkConfig(
         name=name,
-        minkunet=minkunet_config(unet, in_channels=in_channels, num_classes=num_classes),
+        minkunet=minkunet_config(unet, in_channels=in_channels, num_classes=num_classes,
+                                 constant_input=constant_input),
         sp_block=SPBlockConfig(pyramid=PyramidConfig(in_channels=semantic_channels("onehot"),
                                                      base_width=width, channels=pyr,
                                                      image_size=image),
@@ -170,9 +173,11 @@ def _preset(name: str, unet: str, width: int, pyr: tuple, dot: tuple, voxel: flo
                                fine_init=fine_init, fine_sampling=fine_sampling))
 
 
-def _small_fine(name: str, route: str, init: float, sampling: str = "centre") -> NetworkConfig:
+def _small_fine(name: str, route: str, init: float, sampling: str = "centre",
+                constant_input: bool = False) -> NetworkConfig:
     return _preset(name, "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.05, (120, 160),
-                   fine_route=route, fine_init=init, fine_sampling=sampling)
+                   fine_route=route, fine_init=init, fine_sampling=sampling,
+                   constant_input=constant_input)
 
 
 NETWORK_PRESETS: dict[str, NetworkConfig] = {
@@ -191,6 +196,11 @@ NETWORK_PRESETS: dict[str, NetworkConfig] = {
     "small-fine-skip": _small_fine("small-fine-skip", "skip", 0.0),
     # small-fine with the route reading the views at the surface points (mesh vertices)
     "small-fine-pts": _small_fine("small-fine-pts", "head", 4.0, "points"),
+    # the same with a channel of ones beside the colour (MinkUNetConfig.constant_input), so the
+    # 3D branch sees occupancy itself, not only occupancy times centred colour
+    "small-const": _preset("small-const", "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.05,
+                           (120, 160), constant_input=True),
+    "small-fine-pts-const": _small_fine("small-fine-pts-const", "head", 4.0, "points", True),
 }
 
 
