@@ -47,9 +47,10 @@ from tasks.segmentation.geometric_segmentation import GeometricSegParams, segmen
 from tasks.metrics.mask_agreement import agreement_scores  # noqa: E402
 from tasks.metrics.mesh import observed_mask  # noqa: E402
 from tasks.metrics.masks import ConsistencyParams, ConsistencyTracker, MaskScorer, PredictedInstance, instance_ap  # noqa: E402
-from tasks.segmentation.segmenter_sim import DEFAULT_STRENGTH, SimulatedParams  # noqa: E402
+from tasks.segmentation.segmenter_sim import DEFAULT_STRENGTH, SimulatedParams, SimulatedSegmenter  # noqa: E402
 from tasks.segmentation.segmenter_sim import VERSION as SIM_VERSION  # noqa: E402
-from tasks.segmentation.segmenters import SimulatedSegmenter, filter_segmentation, from_ground_truth  # noqa: E402
+from tasks.segmentation.segmenter_interface import from_ground_truth  # noqa: E402
+from tasks.segmentation.segmenters import filter_segmentation  # noqa: E402
 from tasks.segmentation.semantic_map import propagate  # noqa: E402
 from tasks.segmentation.semantic_objects import PropagationParams  # noqa: E402
 from tasks.metrics.semantic import confusion_matrix, miou, sum_confusions  # noqa: E402

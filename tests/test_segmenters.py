@@ -1,13 +1,14 @@
-"""The learned-segmentation interface, its oracle and simulated backends, and R* (tasks/segmentation/segmenters.py,
-tasks/segmentation/segmenter_sim.py, tasks/segmentation/view_quality.py)."""
+"""The learned-segmentation interface, its oracle and simulated backends, and R*
+(tasks/segmentation/segmenter_interface.py, segmenters.py, segmenter_sim.py, view_quality.py)."""
 
 import numpy as np
 import pytest
 
 from tasks.segmentation.labels import NYU40_ID as L
-from tasks.segmentation.segmenter_sim import CONFUSIONS, SimulatedParams, correlated_uniform, corrupt, wrong_class
-from tasks.segmentation.segmenters import (SEGMENTERS, OracleSegmenter, SegmentationResult, SimulatedSegmenter,
-                              filter_segmentation, from_ground_truth, make_segmenter)
+from tasks.segmentation.segmenter_interface import OracleSegmenter, SegmentationResult, from_ground_truth
+from tasks.segmentation.segmenter_sim import (CONFUSIONS, SimulatedParams, SimulatedSegmenter, correlated_uniform, corrupt,
+                                             wrong_class)
+from tasks.segmentation.segmenters import SEGMENTERS, filter_segmentation, make_segmenter
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence
 from tasks.segmentation.view_quality import partial_view_scores
 

@@ -8,8 +8,9 @@ import pytest
 from tasks.geometry.camera import PinholeCamera
 from tasks.segmentation.geometric_segmentation import GeometricSegParams, segment_depth
 from tasks.segmentation.labels import NYU40_ID as L
-from tasks.segmentation.segmenter_sim import SimulatedParams
-from tasks.segmentation.segmenters import SegmentationResult, SimulatedSegmenter, filter_segmentation, from_ground_truth
+from tasks.segmentation.segmenter_interface import SegmentationResult, from_ground_truth
+from tasks.segmentation.segmenter_sim import SimulatedParams, SimulatedSegmenter
+from tasks.segmentation.segmenters import filter_segmentation
 from tasks.segmentation.semantic_map import SemanticObjectMap, propagate
 from tasks.segmentation.semantic_objects import PropagationParams, pack_keys, pixel_voxel_keys, unpack_keys
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence

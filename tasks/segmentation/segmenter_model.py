@@ -51,7 +51,7 @@ from typing import Optional, Sequence
 import cv2
 import numpy as np
 
-from tasks.segmentation.segmenters import SegmentationResult, empty_result
+from tasks.segmentation.segmenter_interface import SegmentationResult, empty_result
 
 VERSION = "1"
 

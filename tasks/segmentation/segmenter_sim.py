@@ -52,12 +52,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import cv2
 import numpy as np
 
 from tasks.segmentation.labels import NYU40_ID as L
-from tasks.segmentation.segmenters import SegmentationResult
+from tasks.segmentation.segmenter_interface import SegmentationResult, frame_ground_truth, from_ground_truth
 from tasks.segmentation.view_quality import ViewQualityParams, partial_view_scores
 
 VERSION = "1"
@@ -248,3 +249,25 @@ def corrupt(oracle: SegmentationResult, depth: np.ndarray, frame_index: int,
     factor = 1.0 - params.edge_prob_drop * s * np.exp(-dist / params.edge_prob_px)
     prob = np.where(out > 0, scores[out] * factor, 0.0).astype(np.float32)
     return SegmentationResult(out, classes, scores, prob, source)
+
+
+# --------------------------------------------------------------------------- the backend
+class SimulatedSegmenter:
+    """``simulated`` backend: the oracle corrupted by ``corrupt``.
+
+    ``frame_index`` defaults to ``frame.index``; pass the index in the original sequence when the
+    frames come from a renumbered subset, so a frame's corruption does not depend on the subset.
+    """
+
+    name = "simulated"
+
+    def __init__(self, params: Optional[SimulatedParams] = None):
+        self.params = SimulatedParams() if params is None else params
+
+    def __call__(self, frame, frame_index: Optional[int] = None) -> SegmentationResult:
+        oracle = from_ground_truth(*frame_ground_truth(frame))
+        return self.corrupt(oracle, frame.depth, frame.index if frame_index is None else frame_index)
+
+    def corrupt(self, oracle: SegmentationResult, depth: np.ndarray, frame_index: int) -> SegmentationResult:
+        """The simulated segmentation from an oracle result computed beforehand (no frame needed)."""
+        return corrupt(oracle, depth, int(frame_index), self.params)

@@ -61,7 +61,7 @@ from typing import Iterable, Iterator, Optional
 import numpy as np
 
 from tasks.geometry.camera import PinholeCamera, check_pose
-from tasks.segmentation.segmenters import SegmentationResult
+from tasks.segmentation.segmenter_interface import SegmentationResult
 from tasks.segmentation.semantic_objects import (ConsistentMasks, MapObject, PropagationParams, evidence_log_odds,
                                                  pixel_voxel_keys, update_posterior)
 from tasks.segmentation.view_quality import partial_view_scores
