@@ -74,8 +74,12 @@ def test_a_scene_whose_artifact_was_deleted_is_rerun_and_only_the_missing_steps_
     row = run_batch(cfg).rows[0]
     assert row["status"] == "ok" and row["read_back"] is False
     cached = {k[len("cached_"):]: v for k, v in row.items() if k.startswith("cached_")}
-    assert cached == {"frames": True, "poses": True, "tsdf": False, "score": False, "segment": True, "masks": True,
-                      "mask_score": True, "labels": False, "mask_agreement": False}  # fmt: skip
+    # The steps after tsdf are recomputed exactly when the new tsdf artifact's content differs (the
+    # first run fused it while tracking, the second after: the same surface, maybe another digest).
+    (again,) = store.list(step="tsdf")
+    reused = again.digest == tsdf.digest
+    assert cached == {"frames": True, "poses": True, "tsdf": False, "score": reused, "segment": True, "masks": True,
+                      "mask_score": True, "labels": reused, "mask_agreement": reused}  # fmt: skip
 
 
 def test_scenes_come_from_a_list_file_a_split_or_synthetic_seeds(tmp_path):

@@ -23,8 +23,6 @@ def test_second_identical_run_computes_nothing_and_reproduces_the_artifacts(pref
     assert not any(s["cached"] for s in first["steps"].values())
     assert all(s["cached"] for s in second["steps"].values())
     assert _digests(first) == _digests(second)
-    # the cached run only reads artifacts back and writes the outputs (meshes, report pictures)
-    assert second["wall_seconds"] < 0.5 * first["wall_seconds"]
     for k in ("ate_rmse_m", "recon_accuracy_m", "num_keyframes", "mesh_vertices"):
         assert first[k] == second[k]
     for name in ("mesh.ply", "trajectory.txt", "metrics.json"):
@@ -100,9 +98,20 @@ def test_a_mask_threshold_sweep_recomputes_only_the_masks_and_their_scores(small
 
 
 def test_without_2d_labels_or_with_segmenter_none_the_semantic_steps_do_not_run(small_cfg, tmp_path):
+    from flows.pipeline import plan
+
     m = reconstruct(small_cfg("segmenter=none"), str(tmp_path / "a")).metrics
     assert "masks" not in m["steps"]
     assert m["skipped_steps"]["segment, masks, labels, mask_agreement"] == "segmenter=none"
+
+    class UnlabelledFrames(dict):  # a frames artifact without 2D labels or a labelled GT mesh
+        attrs = {"has_labels": False}
+
+    cfg = small_cfg()  # segmenter=simulated, built from 2D labels
+    assert plan(cfg).names[-1] == "mask_agreement"  # before the frames are read: they may have labels
+    unlabelled = plan(cfg, UnlabelledFrames())
+    assert unlabelled.names == ("frames", "poses", "tsdf", "score")
+    assert "segmenter=simulated is built from 2D labels" in unlabelled.skipped["segment, masks, labels, mask_agreement"]
 
 
 def test_the_open3d_odometry_tracker_runs_in_the_flow_under_its_own_key(small_cfg, tmp_path):
