@@ -8,7 +8,7 @@ from tasks.tracking.icp_params import ICPParams
 from tasks.tracking.icp_registration import se3_exp
 from tasks.tracking.icp_tracker import ICPTracker, track_icp
 from tests.scenes import box_room_scene, look_at
-from tests.test_icp_tracker import CAM, relative_errors, render_rgbd, trajectory
+from tests.scenes import CAM, relative_errors, render_rgbd, trajectory
 
 
 def test_planes_of_a_room_corner_are_its_walls():

@@ -7,60 +7,17 @@ for the refinement of keyframes), so the module runs in a few seconds once numba
 """
 
 import inspect
-import math
 import re
 
 import numpy as np
 import pytest
 
 from tasks.tracking import icp_kernels as K, icp_photometric as P
-from tasks.geometry.camera import PinholeCamera
 from tasks.tracking.icp_params import ICPParams
 from tasks.tracking.icp_registration import se3_exp
 from tasks.tracking.icp_tracker import ICPTracker, track_icp
-from tests.scenes import box_room_scene, look_at, render_depth
-
-CAM = PinholeCamera(640, 480, 525.0, 525.0, 319.5, 239.5).scaled(320, 240)
-N = 24
-
-
-def relative_errors(est, gt):
-    """Per-frame translation (m) and rotation (deg) errors of est against gt, both relative to
-    their first frame (the tracker's world frame is its first camera)."""
-    g0 = np.linalg.inv(gt[0])
-    out = []
-    for E, G in zip(est, gt):
-        D = np.linalg.inv(g0 @ G) @ E
-        c = np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)
-        out.append((np.linalg.norm(D[:3, 3]), math.degrees(math.acos(c))))
-    return np.array(out)
-
-
-def trajectory(n=N):
-    """A hand-held-like path inside the room: ~1 cm and ~0.7 deg per frame, looking at the sphere."""
-    poses = []
-    for k in range(n):
-        a = k / n
-        eye = np.array([-0.9 + 0.25 * a, 0.1 * np.sin(3 * a), -0.4 + 0.15 * a])
-        target = np.array([0.5 + 0.3 * np.sin(2 * a), 0.3, 0.2 + 0.2 * a])
-        poses.append(look_at(eye, target))
-    return np.stack(poses)
-
-
-def texture(points):
-    """Grey value in [0, 255] of world points: smooth sinusoids along all three axes."""
-    x, y, z = points[..., 0], points[..., 1], points[..., 2]
-    s = np.sin(2 * np.pi * x / 0.23) + np.sin(2 * np.pi * y / 0.17) + np.sin(2 * np.pi * z / 0.19)
-    return 128 + 35 * s
-
-
-def render_rgbd(scene, pose):
-    depth = render_depth(scene, CAM, pose)
-    v, u = np.mgrid[0 : CAM.height, 0 : CAM.width]
-    pts = np.stack([(u - CAM.cx) / CAM.fx * depth, (v - CAM.cy) / CAM.fy * depth, depth], -1)
-    world = pts @ pose[:3, :3].T + pose[:3, 3]
-    grey = np.where(depth > 0, texture(world), 0).clip(0, 255).astype(np.uint8)
-    return np.repeat(grey[..., None], 3, axis=2), depth
+from tests.scenes import (CAM, N, box_room_scene, look_at, relative_errors, render_blocks, render_depth, render_rgbd,
+                          trajectory)
 
 
 @pytest.fixture(scope="module")
@@ -261,10 +218,8 @@ def fast_orbit(n, step_deg=6.6, radius=0.87):
 
 
 def test_fast_orbit_around_the_sphere_is_not_silently_wrong(scene):
-    from tests.test_relocalisation import render  # ORB needs the blocky texture
-
     gt = fast_orbit(10)
-    frames = [render(scene, T) for T in gt]
+    frames = [render_blocks(scene, T) for T in gt]  # ORB needs the blocky texture
     # Without the free-space and deviation checks the tracker slid along the sphere from frame 1
     # on (the first step starts from a zero velocity) and no check flagged it.
     off = run(frames, ICPParams(max_free_space_share=1.0, max_deviation_m=1e9, max_deviation_deg=1e9))

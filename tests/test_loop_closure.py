@@ -16,7 +16,7 @@ from tasks.tracking.loop_closure import (
 )  # fmt: skip
 from tasks.metrics.trajectory import absolute_trajectory_error
 from tests.scenes import box_room_scene, look_at
-from tests.test_icp_tracker import CAM, render_rgbd
+from tests.scenes import CAM, render_rgbd
 
 ON = LoopClosureParams(enabled=True)
 

@@ -92,8 +92,7 @@ _TRACK = textwrap.dedent(
     import numpy as np
     from tasks.tracking.icp_params import ICPParams
     from tasks.tracking.icp_tracker import track_icp
-    from tests.scenes import box_room_scene
-    from tests.test_icp_tracker import CAM, render_rgbd, trajectory
+    from tests.scenes import CAM, box_room_scene, render_rgbd, trajectory
 
     scene = box_room_scene()
     frames = [render_rgbd(scene, T) for T in trajectory(12)]
@@ -119,7 +118,7 @@ def test_cold_and_warm_numba_cache_give_the_same_poses(tmp_path):
     assert poses[0].tobytes() == poses[1].tobytes(), np.abs(poses[0] - poses[1]).max()
 
 
-# In a fresh process: warm_up, then the tracker on the 24-frame box room of test_icp_tracker
+# In a fresh process: warm_up, then the tracker on the 24-frame box room of tests/scenes.py
 # (320x240, keyframe switches and refinements) compiles no new kernel signature.
 _WARM_UP = textwrap.dedent(
     """
@@ -130,8 +129,7 @@ _WARM_UP = textwrap.dedent(
     from tasks.tracking.icp_params import ICPParams
     from tasks.tracking.icp_tracker import track_icp
     from tasks.tracking.icp_warmup import warm_up
-    from tests.scenes import box_room_scene
-    from tests.test_icp_tracker import CAM, render_rgbd, trajectory
+    from tests.scenes import CAM, box_room_scene, render_rgbd, trajectory
 
     def signatures():
         mods = (icp_frames, icp_kernels, icp_photometric, icp_registration, icp_structure)

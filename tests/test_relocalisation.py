@@ -11,27 +11,12 @@ from tasks.tracking import relocalisation as R
 from tasks.tracking.icp_params import ICPParams
 from tasks.tracking.icp_tracker import ICPTracker, track_icp
 from tasks.metrics.trajectory import absolute_trajectory_error
-from tests.scenes import box_room_scene, look_at, render_depth
-from tests.test_icp_tracker import CAM, relative_errors
-
-
-def blocks(points):
-    """Grey value of world points: one pseudo-random value per 7 cm cube."""
-    c = np.floor(points / 0.07).astype(np.int64)
-    return 30 + 0.8 * ((c[..., 0] * 73856093 ^ c[..., 1] * 19349663 ^ c[..., 2] * 83492791) % 251)
+from tests.scenes import CAM, box_room_scene, look_at, relative_errors, render_blocks
 
 
 @pytest.fixture(scope="module")
 def scene():
     return box_room_scene()
-
-
-def render(scene, pose):
-    depth = render_depth(scene, CAM, pose)
-    v, u = np.mgrid[0 : CAM.height, 0 : CAM.width]
-    pts = np.stack([(u - CAM.cx) / CAM.fx * depth, (v - CAM.cy) / CAM.fy * depth, depth], -1)
-    grey = np.where(depth > 0, blocks(pts @ pose[:3, :3].T + pose[:3, 3]), 0).clip(0, 255).astype(np.uint8)
-    return np.repeat(grey[..., None], 3, axis=2), depth
 
 
 def path(n=45):
@@ -48,7 +33,7 @@ def run(frames, **relocalisation):
 
 def test_pnp_recovers_the_pose_between_two_views(scene):
     gt = path()
-    (c0, d0), (c1, _) = render(scene, gt[0]), render(scene, gt[12])
+    (c0, d0), (c1, _) = render_blocks(scene, gt[0]), render_blocks(scene, gt[12])
     kf = R.keyframe_features(c0, d0, CAM)
     assert len(kf.points) > 100
     # 3D points are in the keyframe's camera and project back onto their keypoints
@@ -65,7 +50,7 @@ def test_pnp_recovers_the_pose_between_two_views(scene):
 def test_dropped_frames_are_relocalised_not_guessed(scene):
     gt = path()
     keep = np.r_[0:15, 30:45]  # 15 frames (30 cm) dropped: frame 15 is where frame 30 was
-    frames = [render(scene, T) for T in gt[keep]]
+    frames = [render_blocks(scene, T) for T in gt[keep]]
     without = run(frames, enabled=False)
     assert without.lost[15], without.notes  # ICP from the constant-velocity guess cannot bridge it
     res = run(frames)  # relocalisation is on by default
@@ -79,9 +64,9 @@ def test_dropped_frames_are_relocalised_not_guessed(scene):
 
 def test_a_view_no_keyframe_saw_stays_lost(scene):
     gt = path(24)
-    frames = [render(scene, T) for T in gt]
+    frames = [render_blocks(scene, T) for T in gt]
     far = look_at([1.2, -0.6, 0.6], [-1.5, 0.5, -0.5])  # another corner, looking the other way
-    frames[10] = render(scene, far)
+    frames[10] = render_blocks(scene, far)
     res = run(frames)
     assert res.lost[10] and not res.relocalised[10], res.notes
     gt_jump = gt.copy()
@@ -94,7 +79,7 @@ def test_a_view_no_keyframe_saw_stays_lost(scene):
 def test_old_keyframes_keep_compact_pyramids_and_still_relocalise(scene):
     gt = path()
     keep = np.r_[0:15, 2:10]  # back to the start: frame 15 is where frame 2 was, near the first keyframe
-    frames = [render(scene, T) for T in gt[keep]]
+    frames = [render_blocks(scene, T) for T in gt[keep]]
     params = ICPParams(relocalisation={"full_keyframes": 0})
     tracker = ICPTracker(CAM, params)
     out = [tracker.track(c, d) for c, d in frames]
@@ -110,7 +95,7 @@ def test_old_keyframes_keep_compact_pyramids_and_still_relocalise(scene):
 
 def test_keyframe_cap(scene):
     gt = path()
-    frames = [render(scene, T) for T in gt]
+    frames = [render_blocks(scene, T) for T in gt]
     tracker = ICPTracker(CAM, ICPParams(relocalisation={"max_keyframes": 2}))
     for c, d in frames:
         tracker.track(c, d)
@@ -122,7 +107,7 @@ def test_keyframe_cap(scene):
 def test_keyframe_features_are_made_only_when_a_relocalisation_needs_them(scene):
     gt = path()
     keep = np.r_[0:15, 30:45]
-    frames = [render(scene, T) for T in gt[keep]]
+    frames = [render_blocks(scene, T) for T in gt[keep]]
     tracker = ICPTracker(CAM, ICPParams())
     for c, d in frames[:15]:
         tracker.track(c, d)
