@@ -40,6 +40,17 @@ def scene_config(cfg: DictConfig, seed: int) -> DictConfig:
     return scene
 
 
+def sample_scene_config(cfg: DictConfig, seed: int) -> DictConfig:
+    """``scene_config`` with the semantic and network steps off: a sample reads only the frames,
+    poses and TSDF artifacts, and the steps after them (oracle masks, label fusion, scores, the
+    shipped network) cost ~10 s a cached scene for nothing (their keys do not enter those three)."""
+    scene = scene_config(cfg, seed)
+    with open_dict(scene):
+        scene.segmenter.backend = "none"
+        scene.network.checkpoint = None
+    return scene
+
+
 def sample_from_artifacts(name: str, frames, poses, tsdf, network: NetworkConfig,
                           target_distance_m: float) -> SceneSample:
     """A scene's ``SceneSample`` from its frames / poses / tsdf artifact groups."""
@@ -77,7 +88,7 @@ def build_samples(cfg: DictConfig, seeds, network: NetworkConfig, output_dir: st
     store = ArtifactStore(cfg.paths.store)
     samples = []
     for seed in seeds:
-        scene = scene_config(cfg, seed)
+        scene = sample_scene_config(cfg, seed)
         t0 = time.perf_counter()
         run = reconstruct(scene, os.path.join(output_dir, "scenes", f"seed{int(seed)}"))
         groups = {k: store.open(run.outcomes[k].ref) for k in ("frames", "poses", "tsdf")}
