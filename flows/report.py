@@ -160,8 +160,9 @@ def mask_thumbnails(frames, segment, masks, count: int = 3) -> list[np.ndarray]:
 def write_run_report(store, refs: Mapping[str, Any], metrics: Mapping[str, Any], output_dir: str, max_faces: int = 40000) -> str:
     """``report.html`` + ``report/`` in the run folder: the mesh viewer (colour, semantic labels when a
     semantic step ran, the camera path) with the NYU40 legend, the trajectory under the ATE's
-    alignment, per-class IoU, a few raw vs consistent masks, the grouped metrics and the steps.
-    A section appears only when the steps it shows ran. ``max_faces``: the viewer's decimated mesh."""
+    alignment, per-class IoU, a few raw vs consistent masks, the grouped metrics and the steps (every
+    step of ``flows.pipeline``'s graph: cached, computed, or not run and why). A section appears
+    only when the steps it shows ran. ``max_faces``: the viewer's decimated mesh."""
     from flows import report_metrics as rm
     from flows import report_viewer as rv
 
@@ -199,16 +200,35 @@ def write_run_report(store, refs: Mapping[str, Any], metrics: Mapping[str, Any],
         masks = [write_png(os.path.join(img_dir, f"masks_{k}.png"), t) for k, t in enumerate(thumbs)]
         sections.append(("Keyframes: colour | raw masks | consistent masks (NYU40 palette)", _images(output_dir, masks)))
     sections.append(("Metrics", rm.metrics_html(metrics)))
-    steps = [{"step": k, "cached": s["cached"], "seconds": metrics.get("timings_s", {}).get(k), "compute_seconds": s.get("compute_seconds"),
-              "key": s["key"]} for k, s in metrics.get("steps", {}).items()]  # fmt: skip
-    sections.append(("Steps", html_table(steps)))
-    if metrics.get("skipped_steps"):
-        sections.append(("Not run", html_table([{"step": k, "why": v} for k, v in metrics["skipped_steps"].items()])))
+    sections.append(("Steps", html_table(step_rows(metrics))))
     files = [f for f in ("mesh.ply", "semantic_mesh.ply", "semantic_mesh_labelfusion.ply", "trajectory.txt", "labels.txt", "per_class.csv",
                          "instances.json", "metrics.json", "cli.log") if os.path.exists(os.path.join(output_dir, f))]  # fmt: skip
     sections.append(("Files", " ".join(f"<a href='{f}'>{f}</a>" for f in files)))
     title = f"semrecon run: {metrics.get('dataset')}/{metrics.get('scene')}"
     return write_page(os.path.join(output_dir, "report.html"), title, sections, scripts=[js])
+
+
+def step_rows(metrics: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """A row per step of the step graph (``flows.pipeline``), in its order: cached or computed with
+    its times and key, or "not run" with the reason the run's plan gave (its own or its group's).
+    Steps outside this config's graph (the other ``decode``, the network without a checkpoint's
+    reason) appear once, under the name the plan reported."""
+    from flows.pipeline import GROUPS
+
+    ran, skipped, timings = metrics.get("steps", {}), metrics.get("skipped_steps", {}), metrics.get("timings_s", {})
+    rows, seen = [], set()
+    for group in GROUPS:
+        for step in group.steps:
+            if step.name in seen:
+                continue
+            seen.add(step.name)
+            if step.name in ran:
+                s = ran[step.name]
+                rows.append({"step": step.name, "status": "cached" if s["cached"] else "computed", "seconds": timings.get(step.name),
+                             "compute_seconds": s.get("compute_seconds"), "key": s["key"], "why not": None})  # fmt: skip
+            elif (why := skipped.get(step.name, skipped.get(group.name))) is not None:
+                rows.append({"step": step.name, "status": "not run", "why not": why})
+    return rows
 
 
 def _summary(metrics: Mapping[str, Any], semantic: str | None) -> str:

@@ -80,7 +80,10 @@ def test_a_run_without_semantic_steps_has_no_semantic_section_and_the_viewer_dec
     viewer = _plot_specs(text)["mesh_viewer"]["data"]
     assert [t["name"] for t in viewer] == ["colour", "camera path"]
     assert len(viewer[0]["i"]) <= 2000 < run.metrics["mesh_vertices"]
-    assert "segmenter=none" in text  # the steps not run, and why
+    # The steps table walks the step graph: each semantic step is a row "not run" with the plan's reason.
+    steps = text.split("<h2>Steps</h2>")[1].split("</table>")[0]
+    for step in ("segment", "masks", "mask_score", "labels", "mask_agreement"):
+        assert re.search(rf"<td>{step}</td><td>not run</td>(<td></td>)*<td>segmenter=none</td>", steps), step
 
 
 def test_the_point_splat_draws_nearer_points_over_farther_ones():
