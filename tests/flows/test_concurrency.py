@@ -18,7 +18,8 @@ def test_two_simultaneous_runs_compute_each_step_once(tmp_path):
     outs = [p.communicate(timeout=600)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs), outs
     metrics = [json.load(open(o.strip().splitlines()[-1].split("outputs: ")[1] + "/metrics.json")) for o in outs]
-    for step in ("frames", "poses", "tsdf", "score"):
+    assert list(metrics[0]["steps"]) == list(metrics[1]["steps"]) and len(metrics[0]["steps"]) == 9  # geometry + semantic
+    for step in metrics[0]["steps"]:  # every step, not only the geometry ones
         assert sorted(m["steps"][step]["cached"] for m in metrics) == [False, True], step
         assert metrics[0]["steps"][step]["uri"] == metrics[1]["steps"][step]["uri"]
     assert metrics[0]["ate_rmse_m"] == metrics[1]["ate_rmse_m"]
