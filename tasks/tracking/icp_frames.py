@@ -123,7 +123,7 @@ def build_pyramid(
         V = np.empty(lvl.depth.shape + (3,), np.float32)
         # Without normals the kernel does not touch N. Level 0's normals are left for later
         # (registration gates level 0 with level 1's normals). Level 1's are needed: gating it with
-        # level 2's instead saved 0.2 ms per frame but made ATE worse (tests/test_icp_tracker.py's
+        # level 2's instead saved 0.2 ms per frame but made ATE worse (tests/tracking/test_icp_tracker.py's
         # refine_keyframes test: 1.06 against 0.95 mm; fast room 0.76 against 0.74 mm).
         normals = num_levels == 1 or i > 0
         N = np.empty_like(V) if normals else _NO_NORMALS

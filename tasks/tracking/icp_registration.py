@@ -33,7 +33,7 @@ from tasks.tracking.icp_params import ICPParams
 from tasks.tracking.icp_structure import axis_clusters, extract_planes, manhattan_normal_equations, plane_normal_equations
 
 # The free-space share is a ratio over the frame: every 2nd row and column of 160x120 (4800 points)
-# estimates it as well as all of them (the fast orbit of tests/test_icp_tracker.py: 11.5% against
+# estimates it as well as all of them (the fast orbit of tests/tracking/test_icp_tracker.py: 11.5% against
 # 11.2% from every point, the limit is 4%), at a quarter of the ~0.15 ms per frame.
 _FREE_SPACE_STRIDE = 2
 _MIN_PAIRS = 12  # fewer ICP pairs at a level: the registration failed

@@ -11,7 +11,7 @@ import pytest
 from flows.reconstruct import reconstruct, summary_lines
 from tasks.io.trajectory import write_redwood_log
 from tasks.synthetic import SyntheticConfig, open_synthetic_sequence
-from tests.test_segmenter_model import _tiny_yolo_seg
+from tests.segmentation.test_segmenter_model import _tiny_yolo_seg
 
 SHARED_LIVINGROOM = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "augmented_icl_livingroom1",
                                  "clean_211frames")  # fmt: skip

@@ -16,7 +16,7 @@ from tasks.metrics.trajectory import (
     umeyama_alignment,
 )
 
-TUM_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_trajectories"
+TUM_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "tum_trajectories"
 
 
 def rot_z(deg: float) -> np.ndarray:
