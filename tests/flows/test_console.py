@@ -12,7 +12,7 @@ from flows.config import ROOT
 from tests.flows.conftest import SMALL
 from tests.flows.test_bad_input import CAM, redwood_frames, write_redwood  # noqa: F401  (a fixture)
 
-HEAVY = ("torch", "open3d", "prefect")
+HEAVY = ("torch", "open3d", "prefect", "zarr", "numba")  # zarr: the step modules (--help's table imported them)
 
 
 def _broken_redwood(tmp_path, frames):
