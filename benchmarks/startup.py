@@ -4,6 +4,9 @@ API server among them), with every console line timestamped.
 
     .venv/bin/python benchmarks/startup.py [--numba-cache empty|warm] [--keep DIR] [-- OVERRIDES...]
 
+It runs ``python -m flows.cli run`` (what ``semrecon run`` runs) with this file's checkout as the
+working folder: copied into a git worktree of an earlier commit, it times that commit's code.
+
 Each run gets an empty store and output folder (under a temporary folder, or ``--keep DIR``);
 ``--numba-cache empty`` points ``NUMBA_CACHE_DIR`` at an empty folder (a fresh clone's first
 ``make demo``), ``warm`` keeps the user's cache. The flow's own ``wall_seconds`` and the steps'
@@ -64,7 +67,9 @@ def main() -> None:
     if a.numba_cache == "empty":
         env["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="numba_", dir=work)
     store, outputs = os.path.join(work, "store"), os.path.join(work, "out")
-    cmd = [os.path.join(ROOT, ".venv", "bin", "semrecon"), "run", f"paths.store={store}", f"paths.outputs={outputs}", *a.overrides]
+    # ``python -m flows.cli`` (what the ``semrecon`` script runs) from this file's checkout, so that
+    # a second checkout (a git worktree of an earlier commit) is timed with its own code
+    cmd = [sys.executable, "-m", "flows.cli", "run", f"paths.store={store}", f"paths.outputs={outputs}", *a.overrides]
     load0 = os.getloadavg()
     lines, rc, wall, cpu = run(cmd, env, not a.quiet)
     load1 = os.getloadavg()
