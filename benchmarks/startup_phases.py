@@ -41,13 +41,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-server", action="store_true")
     a = ap.parse_args()
-    if os.environ.get("SEMRECON_FULL_OPEN3D") == "1":
-        import open3d  # noqa: F401  (before flows: nothing deferred)
     load0 = os.getloadavg()[0]
-    import flows  # noqa: F401
-
     print(f"{os.cpu_count()} cores, load average {load0:.2f}\n| part | wall s | CPU s |\n|---|---|---|")
     total_w, total_c = 0.0, 0.0
+    if os.environ.get("SEMRECON_FULL_OPEN3D") == "1":  # before flows: nothing deferred
+        t, c = time.perf_counter(), _cpu()
+        import open3d  # noqa: F401
+
+        total_w, total_c = time.perf_counter() - t, _cpu() - c
+        print(f"| import open3d (open3d.ml included, before flows) | {total_w:.2f} | {total_c:.2f} |")
+    import flows  # noqa: F401
+
     for name in MODULES:
         t, c = time.perf_counter(), _cpu()
         importlib.import_module(name)

@@ -139,6 +139,14 @@ class EphemeralServer:
         deadline = time.monotonic() + timeout_s
         if self.process is None:  # else spawned early (``spawn_ephemeral_server``): only waited on here
             self._spawn()
+        # One client for all the polls: ``httpx.get`` builds a client (and its SSL context) per
+        # call, 49 ms of CPU each, a quarter of a core taken from the starting server at 5 polls/s.
+        with httpx.Client(timeout=5) as client:
+            self._wait_for_health(client, deadline, timeout_s)
+
+    def _wait_for_health(self, client, deadline: float, timeout_s: float) -> None:
+        import httpx
+
         while time.monotonic() < deadline:
             code = self.process.poll()
             if code == 3:  # uvicorn: the port was taken between the check and its bind
@@ -148,7 +156,7 @@ class EphemeralServer:
                 raise PrefectStartupError(f"Prefect's API server exited with code {code} while starting: {self._output()}",
                                           exited=True)  # fmt: skip
             try:
-                if httpx.get(f"{self.api_url}/health", timeout=5).status_code == 200:
+                if client.get(f"{self.api_url}/health").status_code == 200:
                     return
             except httpx.HTTPError:
                 pass
