@@ -14,8 +14,9 @@ over seeds is 0). Training scenes are built as ``semrecon train`` builds them (`
 ground-truth poses, oracle 2D labels); held-out scenes run the same flow with
 ``segmenter=simulated`` (detector-like failures for the masks to fix) and the network steps
 (``flows/network_steps.py``: ``network.checkpoint=<file> network.masks=raw|consistent|oracle``).
-Scores: 3D mIoU / mAcc on the held-out scenes' ground-truth vertices under ScanNet rules
-(unreconstructed vertices count as errors), confusions pooled over the held-out scenes; the
+Scores: 3D mIoU / mAcc on the held-out scenes' observed ground-truth vertices (the steps'
+``gt_confusion``: the GT vertices the frames saw, ScanNet rules; ``gt_confusion_all``, every GT
+vertex, is not used), confusions pooled over the held-out scenes; the
 table gives mean and standard deviation over training seeds, the per-class table (Table II's
 columns) pools the confusions over seeds too.
 
