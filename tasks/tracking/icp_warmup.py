@@ -72,7 +72,7 @@ def warm_up_frames(camera: PinholeCamera, num_frames: int = 8) -> tuple[list, Pi
 
 def warm_up(camera: PinholeCamera, params) -> float:
     """Seconds spent compiling (or loading) the tracker's kernels for ``params``
-    (``tasks.tracking.icp_tracker.ICPParams``) on tiny frames; the result of that tracking is dropped."""
+    (``tasks.tracking.icp_params.ICPParams``) on tiny frames; the result of that tracking is dropped."""
     from tasks.tracking.icp_tracker import track_icp
 
     t0 = time.perf_counter()
