@@ -11,7 +11,7 @@ from __future__ import annotations
 import zarr
 
 from tasks.geometry.camera import PinholeCamera
-from tasks.segmentation.segmenters import SegmentationResult
+from tasks.segmentation.segmenter_interface import SegmentationResult
 
 
 def read_camera(frames: zarr.Group) -> PinholeCamera:

@@ -168,7 +168,7 @@ def _depth_range(values: dict) -> tuple[float, float, str]:
     """The depth (metres) the configured steps use: the tracker's, else the TSDF's."""
     t = values.get("tracker") or {}
     if t.get("method") == "icp":
-        from tasks.tracking.icp_tracker import ICPParams
+        from tasks.tracking.icp_params import ICPParams
 
         icp = {**{"depth_min_m": ICPParams.depth_min_m, "depth_max_m": ICPParams.depth_max_m}, **(t.get("icp") or {})}
         return float(icp["depth_min_m"]), float(icp["depth_max_m"]), "tracker.icp.depth_min_m / depth_max_m"

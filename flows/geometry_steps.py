@@ -114,9 +114,9 @@ def _odometry():
 
 
 def _icp():
-    from tasks.tracking import icp_tracker  # numba kernels: imported only when used
+    from tasks.tracking import icp_params, icp_tracker  # numba kernels: imported only when used
 
-    return icp_tracker.ICPParams, icp_tracker.track_icp, "icp"
+    return icp_params.ICPParams, icp_tracker.track_icp, "icp"
 
 
 # RGB-D trackers: method -> (params dataclass, track function, config subtree), built lazily.

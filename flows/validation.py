@@ -77,7 +77,7 @@ def _dataset(g: dict) -> Optional[Schema]:
 
 def _tracker(g: dict) -> Optional[Schema]:
     if g.get("method") == "icp":
-        from tasks.tracking.icp_tracker import ICPParams
+        from tasks.tracking.icp_params import ICPParams
 
         return {"method": None, "icp": dataclass_schema(ICPParams)}
     if g.get("method") == "rgbd_odometry":
@@ -131,7 +131,7 @@ GROUP_SCHEMAS: dict[str, Callable[[dict], Optional[Schema]]] = {
 
 def _build_tracker(g: dict) -> None:
     if g.get("method") == "icp":
-        from tasks.tracking.icp_tracker import ICPParams as params
+        from tasks.tracking.icp_params import ICPParams as params
 
         sub = "icp"
     elif g.get("method") == "rgbd_odometry":

@@ -1,5 +1,5 @@
 # Depth-only coarse-to-fine point-to-plane ICP, frame-to-keyframe, numba kernels (tasks/tracking/icp_tracker.py).
-# Every field of tasks.tracking.icp_tracker.ICPParams can be set here; the defaults are documented there.
+# Every field of tasks.tracking.icp_params.ICPParams can be set here; the defaults are documented there.
 method: icp
 icp:
   pyramid_levels: 4          # 640x480 input: 320x240, 160x120, 80x60, 40x30

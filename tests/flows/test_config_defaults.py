@@ -27,7 +27,7 @@ from tasks.segmentation.segmenters import FilterParams
 from tasks.segmentation.semantic_objects import PropagationParams
 from tasks.synthetic.config import SyntheticConfig
 from tasks.tracking import keyframes
-from tasks.tracking.icp_tracker import ICPParams
+from tasks.tracking.icp_params import ICPParams
 from tasks.tracking.poses import OdometryParams
 
 REQUIRED = object()  # a field without a default: the YAML must name it (``???`` or a value)

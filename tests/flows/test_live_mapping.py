@@ -44,7 +44,7 @@ def test_the_tsdf_fused_while_tracking_is_the_tsdf_fused_after_it(tmp_path, mode
 def test_auto_fuses_short_sequences_in_a_thread_and_long_ones_in_a_child(tmp_path):
     from flows.geometry_steps import live_mapping_mode
     from flows.steps import SceneContext
-    from tasks.tracking.icp_tracker import ICPParams
+    from tasks.tracking.icp_params import ICPParams
 
     ctx = SceneContext(None, "synthetic", "x", compose([*SMALL, "runner.live_mapping=auto"]), progress=False)
     assert live_mapping_mode(ctx, 16, ICPParams()) == "thread"  # a child's ~3 s start-up would cost more
