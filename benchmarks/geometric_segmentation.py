@@ -39,9 +39,9 @@ from tasks.segmentation.geometric_segmentation import (GeometricSegParams, geome
 DATA = Path("/work/shared/data/augmented_icl_livingroom1/clean_211frames/depth")
 CAMERA = PinholeCamera(640, 480, 525.0, 525.0, 319.5, 239.5)
 CONFIGS = {
-    "full-res": GeometricSegParams(),
+    "full-res": GeometricSegParams(normal_smoothing_px=0),
     # the same metric baselines at half resolution
-    "downsample-2": GeometricSegParams(downsample=2, neighbour_px=1, normal_step_px=1),
+    "downsample-2": GeometricSegParams(downsample=2, neighbour_px=1, normal_step_px=1, normal_smoothing_px=0),
 }
 
 

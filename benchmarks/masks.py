@@ -5,7 +5,7 @@ the 10 s / ~3 m walk that a 300-frame 30 fps sequence covers; ``--fps 30`` gives
 the 12 keyframes see nearly the same view), ground-truth poses, keyframes every 5th frame:
 
 * R_rgb: the ``simulated`` segmenter (``tasks.segmentation.segmenter_sim``, its fixed default strength 0.5
-  unless swept); R_d: ``segment_depth`` with ``normal_smoothing_px=3`` (the default 0 keeps only
+  unless swept); R_d: ``segment_depth`` with ``normal_smoothing_px=3`` (the default; 0 keeps only
   ~11 % of the pixels on the synthetic Kinect-like depth at 320x240: normals too noisy);
   R* = ``filter_segmentation``;
 * propagated masks (``tasks.segmentation.semantic_map``): "paper" = ``PropagationParams.paper()`` (the

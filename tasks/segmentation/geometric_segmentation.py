@@ -68,8 +68,9 @@ class GeometricSegParams:
     neighbour_px: int = 2
     # Half baseline (pixels) of the central differences of the normals; larger = less noise.
     normal_step_px: int = 2
-    # Box-filter radius (pixels) applied to the normals before the edge test; 0 = none.
-    normal_smoothing_px: int = 0
+    # Box-filter radius (pixels) applied to the normals before the edge test; 0 = none. 3, as
+    # conf/masks/default.yaml runs it: with 0 only ~11 % of the pixels survive on Kinect-like depth.
+    normal_smoothing_px: int = 3
     # Components smaller than this (full-resolution pixels) are dropped (id 0).
     min_segment_px: int = 200
     # Work on every downsample-th pixel (1 = full resolution); ids are upsampled (nearest).

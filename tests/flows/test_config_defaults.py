@@ -104,9 +104,7 @@ CASES = [
     case("fusion", lambda: _without(_group("fusion"), "transfer_distance_m"), FusionParams),
     # flows/semantic_steps.py: geometric and filter go to their own dataclasses, final_pass to propagate().
     case("masks", lambda: _without(_group("masks"), "geometric", "filter", "final_pass"), PropagationParams),
-    case("masks.geometric", lambda: _group("masks.geometric"), GeometricSegParams,
-         outside="tasks/segmentation/geometric_segmentation.py GeometricSegParams.normal_smoothing_px is 0, the CLI "
-                 "runs 3 (conf/masks/default.yaml: 0 keeps ~11 % of the pixels on noisy depth)"),
+    case("masks.geometric", lambda: _group("masks.geometric"), GeometricSegParams),
     case("masks.filter", lambda: _group("masks.filter"), FilterParams),
     case("masks=paper (a preset: keys only)", lambda: _without(_group("masks", ["masks=paper"]), "geometric", "filter", "final_pass"),
          PropagationParams, values=False),

@@ -10,6 +10,9 @@ from tests.scenes import look_at, render_depth
 
 CAM = PinholeCamera(320, 240, 262.5, 262.5, 159.5, 119.5)
 SMALL = PinholeCamera(160, 120, 131.25, 131.25, 79.5, 59.5)
+# The scenes here are noise-free: their normals need no smoothing, so the edge rules are seen
+# sharp (the default, 3 px, is for Kinect-like noisy depth).
+SHARP = GeometricSegParams(normal_smoothing_px=0)
 
 
 def _rays(cam):
@@ -59,7 +62,7 @@ def _majority(seg, where):
 def test_floor_wall_and_box_become_separate_segments_and_the_convex_box_stays_one(box_on_floor):
     depth, surface, face = box_on_floor
     assert {0, 1, 2} <= set(np.unique(surface))
-    seg = segment_depth(depth, CAM)
+    seg = segment_depth(depth, CAM, SHARP)
     owner = {}
     for s, name in ((0, "floor"), (1, "wall"), (2, "box")):
         owner[name], share = _majority(seg, surface == s)
@@ -80,7 +83,7 @@ def test_floor_wall_and_box_become_separate_segments_and_the_convex_box_stays_on
 
 def test_downsampled_segmentation_finds_the_same_three_surfaces(box_on_floor):
     depth, surface, _ = box_on_floor
-    seg = segment_depth(depth, CAM, GeometricSegParams(downsample=2, neighbour_px=1, normal_step_px=1))
+    seg = segment_depth(depth, CAM, GeometricSegParams(downsample=2, neighbour_px=1, normal_step_px=1, normal_smoothing_px=0))
     assert seg.shape == depth.shape and seg.dtype == np.int32
     owners = {_majority(seg, surface == s)[0] for s in range(3)}
     assert len(owners) == 3 and 0 not in owners
@@ -95,15 +98,15 @@ def _fold(cam, slope, convex):
 
 
 def test_a_concave_fold_splits_and_a_convex_fold_does_not():
-    convex = segment_depth(_fold(SMALL, 1.0, convex=True), SMALL)
+    convex = segment_depth(_fold(SMALL, 1.0, convex=True), SMALL, SHARP)
     assert convex.max() == 1 and geometric_mask(convex).mean() > 0.97
-    concave = segment_depth(_fold(SMALL, 1.0, convex=False), SMALL)
+    concave = segment_depth(_fold(SMALL, 1.0, convex=False), SMALL, SHARP)
     assert concave.max() == 2
     left, right = concave[:, :70], concave[:, 90:]
     assert len(np.unique(left[left > 0])) == 1 and len(np.unique(right[right > 0])) == 1
     assert left.max() != right.max()
     # A gentle fold (10 degrees between the normals) is below concave_angle_deg = 20: one segment.
-    assert segment_depth(_fold(SMALL, np.tan(np.radians(5)), convex=False), SMALL).max() == 1
+    assert segment_depth(_fold(SMALL, np.tan(np.radians(5)), convex=False), SMALL, SHARP).max() == 1
 
 
 def _square_in_front_of_wall(cam, half=0.3):
@@ -116,7 +119,7 @@ def _square_in_front_of_wall(cam, half=0.3):
 
 def test_a_depth_discontinuity_separates_an_object_from_the_wall_behind_it():
     depth, inside = _square_in_front_of_wall(SMALL)
-    seg = segment_depth(depth, SMALL)
+    seg = segment_depth(depth, SMALL, SHARP)
     square, share_sq = _majority(seg, inside)
     wall, share_wall = _majority(seg, ~inside)
     assert square > 0 and wall > 0 and square != wall
@@ -125,9 +128,9 @@ def test_a_depth_discontinuity_separates_an_object_from_the_wall_behind_it():
     # The normals agree, so only the jump test separates them: a 1 cm step, below the threshold
     # (5.9 cm at 3 m), does not.
     depth[inside] = 2.99
-    assert segment_depth(depth, SMALL).max() == 1
+    assert segment_depth(depth, SMALL, SHARP).max() == 1
     # Components below min_segment_px are dropped (the square has ~3000 px).
-    assert segment_depth(depth, SMALL, GeometricSegParams(min_segment_px=int(inside.sum()) + 1)).max() == 1
+    assert segment_depth(depth, SMALL, GeometricSegParams(min_segment_px=int(inside.sum()) + 1, normal_smoothing_px=0)).max() == 1
 
 
 def test_invalid_depth_gives_no_segment():
@@ -136,7 +139,7 @@ def test_invalid_depth_gives_no_segment():
     depth[80:100, 100:150] = np.nan
     depth[30:40, 120:150] = np.inf
     depth[100:110, 5:30] = -1.0
-    seg = segment_depth(depth, SMALL)
+    seg = segment_depth(depth, SMALL, SHARP)
     assert not seg[5:20, 5:40].any() and not seg[80:100, 100:150].any()
     assert not seg[30:40, 120:150].any() and not seg[100:110, 5:30].any()
     assert seg.max() == 2
@@ -156,7 +159,7 @@ def test_normals_of_a_plane_are_exact_and_point_at_the_camera():
     # plane n . p = -2 m (facing the camera): z = -2 / (n . (rx, ry, 1))
     depth = (-2.0 / (n_true[0] * rx + n_true[1] * ry + n_true[2])).astype(np.float32)
     assert (depth > 0).all()
-    n = normals_from_depth(depth, CAM)
+    n = normals_from_depth(depth, CAM, SHARP)
     assert n.shape == (240, 320, 3) and n.dtype == np.float32
     err = np.linalg.norm(n - n_true, axis=-1)  # ~ the angle in radians
     assert err.max() < 5e-5, err.max()  # float32; every pixel, the image border (one-sided) included
@@ -167,14 +170,14 @@ def test_normals_of_a_plane_are_exact_and_point_at_the_camera():
     depth[50, :] = 0
     depth[50, 100] = 2.0
     depth[49, 100] = depth[51, 100] = 0
-    n = normals_from_depth(depth, CAM)
+    n = normals_from_depth(depth, CAM, SHARP)
     assert np.isnan(n[10:20, 10:20]).all() and np.isnan(n[50, 100]).all()
     assert np.isfinite(n[30:40, 30:40]).all()
 
 
 def test_normals_next_to_a_depth_jump_belong_to_their_own_surface():
     depth, inside = _square_in_front_of_wall(SMALL)
-    n = normals_from_depth(depth, SMALL)
+    n = normals_from_depth(depth, SMALL, SHARP)
     assert np.abs(n - np.array([0, 0, -1], np.float32)).max() < 1e-5  # both planes face the camera
 
 
