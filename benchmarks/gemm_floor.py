@@ -69,8 +69,8 @@ def floor_seconds(records: list[ConvRecord], clock=time.process_time) -> float:
     for r in records:
         n = sum(r.pairs)
         a = torch.rand(n, r.c_in, generator=gen).to(r.dtype)
-        y = torch.empty(n, r.c_out, dtype=r.dtype)
-        w = torch.rand(len(r.pairs), r.c_in, r.c_out, generator=gen).to(r.dtype)
+        y = torch.zeros(n, r.c_out, dtype=r.dtype)  # touched: no page faults in the loop
+        w = torch.rand(len(r.pairs), r.c_in, r.c_out, generator=gen).to(r.dtype) - 0.5
         bounds, start = [], 0
         for p in r.pairs:
             bounds.append((start, start + p))

@@ -8,8 +8,8 @@ views), ``CoordinateManager.kernel_map`` / ``downsample`` (kernel maps and coars
 and ``sparse_layers.sparse_conv`` (every 3D convolution with a kernel map). Each op's self time
 goes to its innermost range; inside a convolution ``aten::index_select`` is the gather, the
 matmuls (``aten::mm``, ``addmm``, ``matmul``) the GEMM, ``aten::index_add_`` (with the
-``scatter_add_`` it calls) and the output buffer's zero fill the scatter, each with the ops it
-calls; anything else is conv "other" (dtype casts, slicing, the autograd Function's Python). Op time outside every range is
+``scatter_add_`` it calls), the CSR ``addmm_`` that replaces it on CPU and the output buffer's
+zero fill the scatter, each with the ops it calls; anything else is conv "other" (dtype casts, slicing, the autograd Function's Python). Op time outside every range is
 "other" (BatchNorm, ReLU, concatenation, the 1x1 convolutions, voxel tensors). The DoT column is
 the part of a row spent inside ``SPBlock.fuse`` (its convolutions included). "untracked" is the
 profiled forward's wall time minus the ops' self times (Python between ops, profiler overhead).
@@ -48,7 +48,7 @@ PHASES = ["kernel map", "gather", "GEMM", "scatter", "conv other", "2D pyramid",
           "DoT (max over views, rest)", "other", "untracked"]
 CONV_OPS = {"aten::index_select": "gather", "aten::mm": "GEMM", "aten::addmm": "GEMM",
             "aten::matmul": "GEMM", "aten::bmm": "GEMM", "aten::index_add_": "scatter",
-            "aten::scatter_add_": "scatter",
+            "aten::scatter_add_": "scatter", "aten::addmm_": "scatter",
             "aten::zeros": "scatter", "aten::new_zeros": "scatter", "aten::zero_": "scatter",
             "aten::fill_": "scatter"}
 RANGES = {"pyramid": "2D pyramid", "projection": "projection", "dot": "DoT (max over views, rest)",
