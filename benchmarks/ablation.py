@@ -20,7 +20,7 @@ vertex, is not used), confusions pooled over the held-out scenes; the
 table gives mean and standard deviation over training seeds, the per-class table (Table II's
 columns) pools the confusions over seeds too.
 
-    .venv/bin/python benchmarks/ablation.py                     # 20 + 5 scenes, 3 seeds
+    .venv/bin/python benchmarks/ablation.py                     # 20 + 10 scenes, 3 seeds
     .venv/bin/python benchmarks/ablation.py --epochs 10 --seeds 0 1 2
 
 Training uses ``conf/train.yaml``'s ``train.augment`` (rotation, scale, colour jitter / drop,
@@ -69,7 +69,8 @@ ORDER = ("3d", "sp-raw", "sp-cons", "sp-oracle", "labelfusion")
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--train-seeds", type=int, nargs="+", default=list(range(1000, 1020)))
-    p.add_argument("--test-seeds", type=int, nargs="+", default=list(range(2000, 2005)))
+    p.add_argument("--test-seeds", type=int, nargs="+",
+                   default=[*range(2000, 2005), *range(3000, 3005)])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds")
     p.add_argument("--network", default="small", help="preset (the 3D variant uses <preset>-3d)")
     p.add_argument("--network-3d", default=None,
