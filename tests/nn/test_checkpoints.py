@@ -16,10 +16,20 @@ def tiny(name="tiny", seed=0) -> SemanticReconNet:
     return SemanticReconNet(network_config(name))
 
 
-@pytest.mark.parametrize("name", ["tiny", "tiny-3d", "paper", "small-fine"])
+@pytest.mark.parametrize("name", ["tiny", "tiny-3d", "paper", "small-fine", "small-const-3d",
+                                  "small-fine-pts-const"])
 def test_config_round_trips_through_plain_dicts(name):
     cfg = network_config(name)
     assert config_from_dict(config_to_dict(cfg)) == cfg
+
+
+def test_const_presets_add_the_constant_channel_and_keep_it_in_the_file(tmp_path):
+    cfg = network_config("small-const-3d")
+    assert cfg.minkunet.constant_input and not network_config("small-3d").minkunet.constant_input
+    assert config_to_dict(cfg)["minkunet"]["constant_input"] is True  # not dropped as a later default
+    torch.manual_seed(0)
+    loaded, meta = load_model(save_checkpoint(tmp_path / "c.pt", SemanticReconNet(cfg)))
+    assert meta["config"] == cfg and loaded.unet.conv0p1s1.kernel.shape[1] == 4
 
 
 def test_saved_model_loads_with_its_config_and_weights(tmp_path):
