@@ -21,7 +21,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import flows.store as S  # noqa: E402
-from flows.store_integrity import ContentDigest  # noqa: E402
+from flows.store_digest import ContentDigest  # noqa: E402
 
 STREAMS = {"color": np.uint8, "depth": np.float32, "labels": np.uint16, "instances": np.int32}
 

@@ -28,13 +28,11 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
 import hashlib
 import json
 import os
 import posixpath
 import shutil
-import socket
 import uuid
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -45,13 +43,11 @@ import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import FsspecStore, LocalStore
 
-from flows.store_integrity import ContentDigest, json_default, row_ranges
+from flows.store_digest import ContentDigest, json_default, row_ranges
+from flows.store_files import HOST, TMP_MARK, FileLock, async_fs, no_space, protocols, remove_dead_writers
 from flows.store_names import check_name, scene_folder, scene_of_folder
 
 FORMAT_VERSION = 1  # bump when the layout of the store itself changes
-_TMP_MARK = ".partial-"
-_HOST = socket.gethostname().replace("-", "_")
-_NO_SPACE = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
 CHUNK_CHECKSUMS = True
 
 
@@ -142,7 +138,7 @@ class ArtifactStore:
     def __init__(self, root: str) -> None:
         self.root = str(root)
         self.fs, self._base = fsspec.core.url_to_fs(self.root)
-        self.local = "file" in _protocols(self.fs)
+        self.local = "file" in protocols(self.fs)
         if self.local:
             self._base = os.path.abspath(self._base)
 
@@ -164,7 +160,7 @@ class ArtifactStore:
     def _zarr_store(self, path: str, read_only: bool):
         if self.local:
             return LocalStore(path, read_only=read_only)
-        return FsspecStore(_async_fs(self.fs), path=path, read_only=read_only)
+        return FsspecStore(async_fs(self.fs), path=path, read_only=read_only)
 
     def uri(self, path: str) -> str:
         return path if self.local else self.fs.unstrip_protocol(path)
@@ -202,7 +198,7 @@ class ArtifactStore:
         refs = []
         for path in sorted(self.fs.glob(self._pattern(dataset, scene, step, "*.zarr"))):
             parts = path.rstrip("/").split("/")
-            if _TMP_MARK in parts[-1] or parts[-1].endswith(".lock"):
+            if TMP_MARK in parts[-1] or parts[-1].endswith(".lock"):
                 continue
             names = self._names_of(path)
             ref = self.lookup(*names) if names is not None else None
@@ -249,7 +245,7 @@ class ArtifactStore:
         is ever read."""
         if not self.local:
             return contextlib.nullcontext()
-        return _FileLock(self.path(dataset, scene, step, key) + ".lock")
+        return FileLock(self.path(dataset, scene, step, key) + ".lock")
 
     def remove_leftovers(self, dataset: str | None = None, scene: str | None = None) -> list[str]:
         """Delete temporary and incomplete artifact folders (crashed writers). Returns their paths."""
@@ -259,25 +255,10 @@ class ArtifactStore:
             names = self._names_of(path)
             if name.endswith(".lock") or names is None:
                 continue
-            if _TMP_MARK in name or self.lookup(*names) is None:
+            if TMP_MARK in name or self.lookup(*names) is None:
                 self.fs.rm(path, recursive=True)
                 removed.append(path)
         return removed
-
-
-class _FileLock:
-    def __init__(self, path: str) -> None:
-        self.path = path
-
-    def __enter__(self) -> "_FileLock":
-        os.makedirs(os.path.dirname(self.path), exist_ok=True)
-        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        fcntl.flock(self.fd, fcntl.LOCK_EX)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        fcntl.flock(self.fd, fcntl.LOCK_UN)
-        os.close(self.fd)
 
 
 class _WriteTransaction:
@@ -286,11 +267,11 @@ class _WriteTransaction:
         self.final = store.path(dataset, scene, step, key)
         self.ref: ArtifactRef | None = None
         # Local disk: write beside the final name, rename at the end. Object store: write in place.
-        self.tmp = f"{self.final}{_TMP_MARK}{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}" if store.local else self.final
+        self.tmp = f"{self.final}{TMP_MARK}{HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}" if store.local else self.final
 
     def __enter__(self) -> ArtifactWriter:
         if self.store.local:
-            _remove_dead_writers(self.final)
+            remove_dead_writers(self.final)
         elif self.store.fs.exists(self.final):
             self.store.fs.rm(self.final, recursive=True)  # an incomplete leftover: lookup said so
         try:
@@ -309,7 +290,7 @@ class _WriteTransaction:
 
     def _raise_if_no_space(self, exc: BaseException) -> None:
         """A full disk (or quota) while writing: say which store, and that nothing is lost."""
-        if _no_space(exc):
+        if no_space(exc):
             raise OSError(
                 errno.ENOSPC,
                 f"no space left on the device of the store {self.store.root} while writing "
@@ -358,52 +339,3 @@ class _WriteTransaction:
         self.ref = self.writer.ref = self.store.lookup(*self.names)
         if self.ref is None:
             raise RuntimeError(f"artifact {self.final} was written but does not read back as complete")
-
-
-def _no_space(exc: BaseException | None) -> bool:
-    """True when ``exc`` or an exception it was raised from is a full disk (ENOSPC / EDQUOT)."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        if isinstance(exc, OSError) and exc.errno in _NO_SPACE:
-            return True
-        exc = exc.__cause__ or exc.__context__
-    return False
-
-
-def _remove_dead_writers(final: str) -> None:
-    """Delete temporary folders of this artifact left by writers on this host that no longer run
-    (a SIGKILLed run); a live writer's folder is left alone."""
-    folder, name = os.path.split(final)
-    if not os.path.isdir(folder):
-        return
-    for entry in os.listdir(folder):
-        if not entry.startswith(name + _TMP_MARK):
-            continue
-        host, _, rest = entry[len(name + _TMP_MARK) :].rpartition("-")[0].rpartition("-")
-        if host == _HOST and rest.isdigit() and not _alive(int(rest)):
-            shutil.rmtree(os.path.join(folder, entry), ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _protocols(fs: fsspec.AbstractFileSystem) -> tuple[str, ...]:
-    p = fs.protocol
-    return (p,) if isinstance(p, str) else tuple(p)
-
-
-def _async_fs(fs: fsspec.AbstractFileSystem):
-    if getattr(fs, "async_impl", False):
-        return fs
-    from fsspec.implementations.asyn_wrapper import AsyncFileSystemWrapper
-
-    return AsyncFileSystemWrapper(fs, asynchronous=True)
-

@@ -7,8 +7,8 @@ Two checks, at two costs:
   CRC-32C. ``damaged_chunks`` reads the chunk files and compares, without decompressing. It finds
   a truncated, zeroed or bit-flipped chunk. A valid chunk copied over another passes it.
 * **The content digest.** ``content_digest`` reads and decodes every array and re-hashes it as the
-  writer did (``ContentDigest``). It also finds a swapped chunk. It costs a full read and decode,
-  so it is the job of ``semrecon store verify``, not of every run.
+  writer did (``flows.store_digest.ContentDigest``). It also finds a swapped chunk. It costs a full
+  read and decode, so it is the job of ``semrecon store verify``, not of every run.
 
 ``flows.steps.run_step`` checks the chunks of each cached artifact before reusing it, and the
 inputs of a step whose compute fails on a read (the reasons are in its docstring).
@@ -20,8 +20,6 @@ before it stay cached. They carry no checksums, though; ``store verify`` can sti
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import re
 import sys
@@ -32,6 +30,8 @@ import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ShardingCodec
 
+from flows.store_digest import ContentDigest, row_ranges
+
 if TYPE_CHECKING:
     from flows.store import ArtifactRef, ArtifactStore
 
@@ -41,48 +41,6 @@ log = logging.getLogger("semrecon")
 META_KEYS = frozenset({"complete", "digest", "step", "key", "timings", "rows", "damaged"})
 _BLOCK_ROWS = 32  # rows read at a time when re-hashing a streamed array (bounded memory)
 _READ_ERROR = re.compile(r"decompress|checksum|codec|corrupt|truncat|invalid input", re.I)
-
-
-def json_default(o: Any) -> Any:
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"cannot hash config value of type {type(o).__name__}: {o!r}")
-
-
-class ContentDigest:
-    """Incremental content hash of an artifact (blake2b, order-independent across arrays)."""
-
-    def __init__(self) -> None:
-        self._parts: dict[str, "hashlib._Hash"] = {}
-
-    def update(self, name: str, data: np.ndarray) -> None:
-        h = self._parts.setdefault(name, hashlib.blake2b(digest_size=16))
-        data = np.ascontiguousarray(data)
-        h.update(f"{data.dtype.str}{data.shape}".encode())
-        h.update(data.tobytes())
-
-    def finish(self, attrs: Mapping[str, Any]) -> str:
-        h = hashlib.blake2b(digest_size=16)
-        for name in sorted(self._parts):
-            h.update(name.encode())
-            h.update(self._parts[name].digest())
-        h.update(json.dumps(attrs, sort_keys=True, default=json_default).encode())
-        return h.hexdigest()
-
-
-def row_ranges(rows: Sequence[int]) -> list[list[int]]:
-    """Sorted row indices as ``[start, stop)`` ranges: how the store records the rows streamed into an array."""
-    out: list[list[int]] = []
-    for r in sorted(set(int(r) for r in rows)):
-        if out and out[-1][1] == r:
-            out[-1][1] = r + 1
-        else:
-            out.append([r, r + 1])
-    return out
 
 
 def describe(ref: "ArtifactRef") -> str:

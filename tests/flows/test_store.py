@@ -96,7 +96,7 @@ def test_an_fsspec_url_works_as_root():
 def test_a_new_writer_removes_temporaries_of_dead_writers_but_not_of_live_ones(tmp_path):
     import subprocess
 
-    from flows.store import _HOST
+    from flows.store_files import HOST as _HOST
 
     dead = subprocess.Popen(["true"])
     dead.wait()
