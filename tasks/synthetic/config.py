@@ -32,7 +32,7 @@ class SyntheticConfig:
     """
 
     seed: int = 0
-    num_frames: int = 120
+    num_frames: int = 150  # conf/dataset/synthetic.yaml's, the demo's
     width: int = 640
     height: int = 480
     fx: Optional[float] = None

@@ -111,8 +111,7 @@ CASES = [
     case("segmenter=simulated", lambda: _without(_group("segmenter"), "backend"), SimulatedParams),
     case("segmenter=model", lambda: _without(_group("segmenter", ["segmenter=model"]), "backend"), ModelParams),
     # flows/datasets.py: the synthetic reader's options are SyntheticConfig's; on_bad_frame is the flow's.
-    case("dataset=synthetic", lambda: _without(_group("dataset"), "name", "on_bad_frame"), SyntheticConfig,
-         outside="tasks/synthetic/config.py SyntheticConfig.num_frames is 120, the CLI runs 150"),
+    case("dataset=synthetic", lambda: _without(_group("dataset"), "name", "on_bad_frame"), SyntheticConfig),
     case("train.augment", lambda: _group("train.augment", config_name="train"), Augment,
          outside="tasks/nn/augment.py Augment() is no augmentation (rotate False, scale 0), the CLI trains with "
                  "rotate True, scale 0.1 (the shipped checkpoint's recipe)"),
