@@ -156,10 +156,20 @@ _FAKE_UVICORN = textwrap.dedent(
 )
 
 
-def test_a_server_spawned_early_is_the_one_the_run_waits_for(tmp_path, monkeypatch):
+@pytest.fixture
+def no_standing_server(monkeypatch):
+    """No server named anywhere: not in the environment, and not in Prefect's settings, which an
+    earlier test of the same process may have left holding its server's URL."""
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    with temporary_settings(restore_defaults={PREFECT_API_URL}):
+        yield
+
+
+def test_a_server_spawned_early_is_the_one_the_run_waits_for(tmp_path, monkeypatch, no_standing_server):
     (tmp_path / "uvicorn.py").write_text(_FAKE_UVICORN)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
-    monkeypatch.delenv("PREFECT_API_URL", raising=False)
     monkeypatch.setattr(prefect_api, "_server", None)
     monkeypatch.setattr(prefect_api, "_early", None)
     assert not prefect_api.spawn_ephemeral_server("http://127.0.0.1:4200/api")  # a standing server: nothing spawned
