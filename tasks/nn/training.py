@@ -70,7 +70,7 @@ class TrainParams:
     num_views: int = 5
     batch_scenes: int = 1
     seed: int = 0
-    checkpoint_every: int = 0
+    checkpoint_every: int = 20  # conf/train.yaml's; not part of a run's identity
     progress: bool = True
     augment: Augment = field(default_factory=lambda: Augment())
     lr_schedule: str = "constant"

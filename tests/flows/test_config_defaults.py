@@ -117,8 +117,7 @@ CASES = [
                  "rotate True, scale 0.1 (the shipped checkpoint's recipe)"),
     # flows/train.py train_params: the keys of train that TrainParams takes (the rest are the flow's).
     case("train", lambda: {k: v for k, v in _without(_group("train", config_name="train"), "augment").items()
-                           if k in library_defaults(TrainParams)}, TrainParams,
-         outside="tasks/nn/training.py TrainParams.checkpoint_every is 0, the CLI checkpoints every 20 iterations"),
+                           if k in library_defaults(TrainParams)}, TrainParams),
 ]
 
 
