@@ -22,6 +22,14 @@ for _k, _v in {
 }.items():
     _os.environ.setdefault(_k, _v)
 
+# numpy's OpenBLAS on one thread unless the user says otherwise: its idle threads busy-wait, and
+# the frames step (two frames rendered at once, the store writing beside them) lost a third of its
+# CPU to them: 19.4 s wall / 36.4 CPU-s with OpenBLAS's default threads, 15.5 s / 26.4 CPU-s with
+# one, the same bytes (benchmarks/frames_profile.py; docs/decisions.md "numpy's BLAS threads").
+# The BLAS products here are small (3x3 transforms of many points), which threads do not speed up.
+if not (_os.environ.get("OPENBLAS_NUM_THREADS") or _os.environ.get("OMP_NUM_THREADS")):
+    _os.environ["OPENBLAS_NUM_THREADS"] = "1"
+
 # Open3D-ML (scikit-learn, scipy.stats: ~1.9 s of ``import open3d``) loads only if something uses it.
 from flows.open3d_import import defer_unused_open3d_modules as _defer_open3d_ml  # noqa: E402
 
