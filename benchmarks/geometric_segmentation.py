@@ -11,8 +11,8 @@ It also writes one PNG per configuration with a frame's depth, normals ((1 - n) 
 segments (random colours, id 0 black) side by side.
 
 Run from the repository root:
-    .venv/bin/python benchmarks/geometric_segmentation.py                    # PNGs into /tmp
-    .venv/bin/python benchmarks/geometric_segmentation.py /tmp/out --frames 50 --png-frame 100
+    .venv/bin/python benchmarks/geometric_segmentation.py --depth-dir PATH/depth            # PNGs into /tmp
+    .venv/bin/python benchmarks/geometric_segmentation.py /tmp/out --depth-dir PATH/depth --frames 50
 """
 
 from __future__ import annotations
@@ -36,7 +36,6 @@ from tasks.geometry.camera import PinholeCamera  # noqa: E402
 from tasks.segmentation.geometric_segmentation import (GeometricSegParams, geometric_mask,  # noqa: E402
                                           normals_from_depth, segment_depth)
 
-DATA = Path("/work/shared/data/augmented_icl_livingroom1/clean_211frames/depth")
 CAMERA = PinholeCamera(640, 480, 525.0, 525.0, 319.5, 239.5)
 CONFIGS = {
     "full-res": GeometricSegParams(normal_smoothing_px=0),
@@ -77,18 +76,21 @@ def open3d_normals(depth: np.ndarray) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("out_dir", nargs="?", default="/tmp", help="where the PNGs go (default /tmp)")
+    ap.add_argument("--depth-dir", type=Path, required=True,
+                    help="the depth/ folder of an ICL-NUIM living room sequence (uint16 mm PNGs), e.g. "
+                         "augmented_icl_livingroom1/clean_211frames/depth")
     ap.add_argument("--frames", type=int, default=211, help="how many frames to time (default all)")
     ap.add_argument("--png-frame", type=int, default=100, help="frame index shown in the PNGs")
     ap.add_argument("--peer-frames", type=int, default=3, help="frames for the Open3D peer (0 = skip)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    files = sorted(DATA.glob("*.png"))[: args.frames]
+    files = sorted(args.depth_dir.glob("*.png"))[: args.frames]
     if not files:
-        raise SystemExit(f"no depth frames under {DATA}")
+        raise SystemExit(f"no depth frames under {args.depth_dir}")
     depths = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0 for f in files]
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    print(f"{len(depths)} frames {CAMERA.width}x{CAMERA.height} from {DATA}, 1 thread")
+    print(f"{len(depths)} frames {CAMERA.width}x{CAMERA.height} from {args.depth_dir}, 1 thread")
 
     first, _ = timed(normals_from_depth, depths[0], CAMERA)
     ours = statistics.median(timed(normals_from_depth, d, CAMERA)[0] for d in depths[:50])
