@@ -60,7 +60,8 @@ from flows.train import augment_params, build_samples, scene_config  # noqa: E40
 from tasks.metrics import semantic as sm  # noqa: E402
 from tasks.nn.checkpoints import save_checkpoint  # noqa: E402
 from tasks.nn.network_config import network_config  # noqa: E402
-from tasks.nn.training import Augment, TrainParams, train  # noqa: E402
+from tasks.nn.augment import NO_AUGMENT  # noqa: E402
+from tasks.nn.training import TrainParams, train  # noqa: E402
 
 MASKS = {"sp-raw": "raw", "sp-cons": "consistent", "sp-oracle": "oracle"}
 ORDER = ("3d", "sp-raw", "sp-cons", "sp-oracle", "labelfusion")
@@ -95,9 +96,9 @@ def parse_args(argv=None):
 
 def train_variant(cfg, samples, preset: str, seed: int, args) -> str:
     """Train (or resume) one network; returns its checkpoint file."""
-    augment = Augment() if args.no_augment else augment_params(cfg.train.get("augment"))
+    augment = NO_AUGMENT if args.no_augment else augment_params(cfg.train.get("augment"))
     # augmented runs get their own folders: a folder written without augmentation stays resumable
-    suffix = "" if augment == Augment() else "-aug"
+    suffix = "" if augment == NO_AUGMENT else "-aug"
     schedule = args.lr_schedule or str(cfg.train.get("lr_schedule", "constant"))
     if schedule != "constant":
         suffix += f"-{schedule}{args.epochs}"

@@ -51,6 +51,7 @@ from tasks.segmentation.labels import SCANNET20_IDS  # noqa: E402
 from tasks.nn.network_config import network_config  # noqa: E402
 from tasks.nn.scene_inputs import nyu40_to_train_ids, voxel_targets  # noqa: E402
 from tasks.nn.sp_block import SemanticReconNet  # noqa: E402
+from tasks.nn.augment import NO_AUGMENT  # noqa: E402
 from tasks.nn.training import Augment, TrainParams, collate, evaluate, train  # noqa: E402
 
 SHORT = dict(zip(range(len(SCANNET20_IDS)), sm.SCANNET20_SHORT))
@@ -59,11 +60,11 @@ RECIPE_AUG = Augment(rotate=True, scale=0.1)  # conf/train.yaml's train.augment
 # name -> (lr, augment, class_balance)
 VARIANTS = {
     "recipe": (0.01, RECIPE_AUG, 0.0),
-    "no-aug": (0.01, Augment(), 0.0),
+    "no-aug": (0.01, NO_AUGMENT, 0.0),
     "balanced": (0.01, RECIPE_AUG, 0.5),
     "lr0.05": (0.05, RECIPE_AUG, 0.0),
     "balanced-lr0.05": (0.05, RECIPE_AUG, 0.5),
-    "no-aug-balanced-lr0.05": (0.05, Augment(), 0.5),
+    "no-aug-balanced-lr0.05": (0.05, NO_AUGMENT, 0.5),
 }
 
 

@@ -27,6 +27,7 @@ from flows.artifacts import read_camera
 from flows.store import ArtifactStore
 from tasks.nn.network_config import NetworkConfig, network_config
 from tasks.nn.scene_inputs import point_targets, voxel_targets, voxelize_points
+from tasks.nn.augment import NO_AUGMENT
 from tasks.nn.training import Augment, Keyframes, SceneSample, TrainParams, TrainResult, train
 
 log = logging.getLogger("semrecon")
@@ -103,7 +104,7 @@ def build_samples(cfg: DictConfig, seeds, network: NetworkConfig, output_dir: st
 def augment_params(a: DictConfig | None) -> Augment:
     """``train.augment`` as an ``Augment`` (absent: no augmentation)."""
     if a is None:
-        return Augment()
+        return NO_AUGMENT
     return Augment(rotate=bool(a.get("rotate", False)), scale=float(a.get("scale", 0.0)),
                    color_shift=float(a.get("color_shift", 0.0)),
                    color_noise=float(a.get("color_noise", 0.0)),

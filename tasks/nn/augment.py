@@ -17,7 +17,8 @@ from tasks.nn.views import Views
 @dataclass(frozen=True)
 class Augment:
     """Training-time augmentation (MinkowskiNet-style), every draw from the training
-    ``torch.Generator`` (so a resumed run stays bit-identical). All off by default.
+    ``torch.Generator`` (so a resumed run stays bit-identical). The defaults are conf/train.yaml's
+    ``train.augment``, the shipped checkpoint's recipe (rotation + scale); ``NO_AUGMENT`` is none.
 
     ``rotate``: a uniform angle in [0, 2 pi) about the vertical (z) axis through the scene's
     centre (mean voxel centre in x, y); ``scale``: a uniform factor in [1 - scale, 1 + scale]
@@ -32,8 +33,8 @@ class Augment:
     classify); colours clamped to [-0.5, 0.5]. ``random_view_count``: each scene gets a uniform
     number of views in 1..num_views instead of num_views."""
 
-    rotate: bool = False
-    scale: float = 0.0
+    rotate: bool = True
+    scale: float = 0.1
     color_shift: float = 0.0
     color_noise: float = 0.0
     color_drop: float = 0.0
@@ -51,6 +52,10 @@ class Augment:
     @property
     def colour(self) -> bool:
         return self.color_shift > 0 or self.color_noise > 0 or self.color_drop > 0
+
+
+# No augmentation: the scenes as they are (also the training identity of the runs before it).
+NO_AUGMENT = Augment(rotate=False, scale=0.0)
 
 
 def _uniform(gen: torch.Generator, size: int = 1) -> np.ndarray:

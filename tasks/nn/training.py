@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from tasks.metrics import semantic as semantic_metrics
-from tasks.nn.augment import Augment, augment_sample
+from tasks.nn.augment import NO_AUGMENT, Augment, augment_sample
 from tasks.nn.checkpoints import without_later_defaults
 from tasks.nn.network_config import NetworkConfig
 from tasks.nn.scene_inputs import (IGNORE_INDEX, NUM_TRAIN_CLASSES, select_views,
@@ -52,7 +52,7 @@ LR_SCHEDULES = ("constant", "poly", "cosine")
 class TrainParams:
     """``checkpoint_every``: iterations between mid-epoch checkpoints (0: epoch ends only).
     ``batch_scenes``: scenes per iteration (the paper's batch is 12 scenes on 4 GPUs).
-    ``augment``: training-time augmentation (``Augment``; off by default).
+    ``augment``: training-time augmentation (``Augment``: its defaults are the recipe; ``NO_AUGMENT``).
     ``lr_schedule``: ``"constant"`` (the paper's fixed lr), ``"poly"`` (``lr (1 - i / T)**0.9``)
     or ``"cosine"`` (``lr (1 + cos(pi i / T)) / 2``), i the iteration, T = epochs x iterations
     per epoch; set before every step from (epoch, step) alone, so a resumed run stays
@@ -88,7 +88,7 @@ class TrainParams:
         d = dataclasses.asdict(self)
         for free in ("checkpoint_every", "progress"):
             d.pop(free)
-        if self.augment == Augment():  # no augmentation: the identity of the runs before it
+        if self.augment == NO_AUGMENT:  # no augmentation: the identity of the runs before it
             d.pop("augment")
         if self.lr_schedule == "constant":  # the identity of the runs before schedules
             d.pop("lr_schedule")

@@ -112,9 +112,7 @@ CASES = [
     case("segmenter=model", lambda: _without(_group("segmenter", ["segmenter=model"]), "backend"), ModelParams),
     # flows/datasets.py: the synthetic reader's options are SyntheticConfig's; on_bad_frame is the flow's.
     case("dataset=synthetic", lambda: _without(_group("dataset"), "name", "on_bad_frame"), SyntheticConfig),
-    case("train.augment", lambda: _group("train.augment", config_name="train"), Augment,
-         outside="tasks/nn/augment.py Augment() is no augmentation (rotate False, scale 0), the CLI trains with "
-                 "rotate True, scale 0.1 (the shipped checkpoint's recipe)"),
+    case("train.augment", lambda: _group("train.augment", config_name="train"), Augment),
     # flows/train.py train_params: the keys of train that TrainParams takes (the rest are the flow's).
     case("train", lambda: {k: v for k, v in _without(_group("train", config_name="train"), "augment").items()
                            if k in library_defaults(TrainParams)}, TrainParams),

@@ -224,7 +224,7 @@ def test_training_and_prediction_read_the_kept_points(scene):
     assert surface_of([plain], model) is None and surface_of([kept], tiny("head")) is None
     s = surface_of([kept, kept], model)
     assert s.points.shape == (2 * n, 3) and torch.equal(s.rows[n:], torch.arange(n) + n)
-    aug, _ = augment_sample(kept, None, Augment(rotate=True), model.config,
+    aug, _ = augment_sample(kept, None, Augment(rotate=True, scale=0.0), model.config,
                             torch.Generator().manual_seed(0))
     s = surface_of([aug], model)
     assert s is not None and s.rows.max() < len(aug.voxels) and len(s.rows) == n

@@ -10,6 +10,7 @@ from tasks.geometry.camera import PinholeCamera
 from tasks.nn.network_config import network_config
 from tasks.nn.scene_inputs import IGNORE_INDEX, VoxelInput
 from tasks.nn.toy_scene import make_toy_scene
+from tasks.nn.augment import NO_AUGMENT
 from tasks.nn.training import (METRIC_COLUMNS, Augment, Keyframes, SceneSample, TrainParams,
                                augment_sample, collate, train, voxel_confusion)
 
@@ -42,7 +43,7 @@ def scenes():
 
 
 def test_loss_decreases_when_overfitting_one_scene(scenes, tmp_path):
-    params = TrainParams(epochs=6, num_views=3, progress=False)
+    params = TrainParams(augment=NO_AUGMENT, epochs=6, num_views=3, progress=False)
     res = train(TINY, scenes[:1], [], params, str(tmp_path), resume=False)
     loss = res.metrics["train_loss"].to_numpy()
     assert list(res.metrics.columns) == list(METRIC_COLUMNS)
@@ -70,7 +71,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_weights_and_table(scenes, tmp
     """3 scenes (3 iterations an epoch), 2 epochs, a checkpoint every 2 iterations and at each
     epoch end: killed after iteration 1 (resumes from the epoch start and redoes it), 2 (just
     checkpointed) or 3 (before the epoch's evaluation and checkpoint), the resumed run ends equal."""
-    params = TrainParams(epochs=2, num_views=2, checkpoint_every=2, seed=3, progress=False)
+    params = TrainParams(augment=NO_AUGMENT, epochs=2, num_views=2, checkpoint_every=2, seed=3, progress=False)
     whole = train(TINY, scenes, scenes[:1], params, str(tmp_path / "whole"), resume=False)
     with pytest.raises(Kill):
         train(TINY, scenes, scenes[:1], params, str(tmp_path / "cut"), on_iteration=kill_after(*kill_at))
@@ -87,14 +88,14 @@ def test_a_killed_run_resumes_to_the_uninterrupted_weights_and_table(scenes, tmp
 
 
 def test_a_finished_run_resumed_trains_nothing_and_a_different_run_is_refused(scenes, tmp_path):
-    params = TrainParams(epochs=1, num_views=2, progress=False)
+    params = TrainParams(augment=NO_AUGMENT, epochs=1, num_views=2, progress=False)
     first = train(TINY, scenes[:2], [], params, str(tmp_path))
     again = train(TINY, scenes[:2], [], params, str(tmp_path))
     assert again.resumed_from == (1, 0)
     for k, v in first.model.state_dict().items():
         assert torch.equal(v, again.model.state_dict()[k])
     with pytest.raises(ValueError, match="different training run"):
-        train(TINY, scenes[:2], [], TrainParams(epochs=1, lr=0.02, progress=False), str(tmp_path))
+        train(TINY, scenes[:2], [], TrainParams(augment=NO_AUGMENT, epochs=1, lr=0.02, progress=False), str(tmp_path))
 
 
 def test_batches_of_scenes_keep_each_scene_its_batch_index_and_views(scenes, tmp_path):
@@ -104,7 +105,7 @@ def test_batches_of_scenes_keep_each_scene_its_batch_index_and_views(scenes, tmp
     assert x.coords[:n0, 0].eq(0).all() and x.coords[n0:, 0].eq(1).all()
     assert len(targets) == n0 + len(scenes[1].voxels)
     assert v.batch.tolist() == [0, 0, 1, 1]
-    params = TrainParams(epochs=1, num_views=2, batch_scenes=2, progress=False)
+    params = TrainParams(augment=NO_AUGMENT, epochs=1, num_views=2, batch_scenes=2, progress=False)
     res = train(TINY, scenes, [], params, str(tmp_path), resume=False)
     assert res.metrics["iterations"].tolist() == [2]  # 3 scenes in batches of 2
 
@@ -162,7 +163,7 @@ def test_augmentation_moves_voxels_and_views_together(scenes):
                               torch.eye(3, dtype=av.poses.dtype).expand(len(av), 3, 3), atol=1e-5)
     # colour drop: one colour for the whole scene; inputs untouched
     feats = s.voxels.feats.copy()
-    a, _ = augment_sample(s, views, Augment(color_drop=1.0), TINY, torch.Generator().manual_seed(0))
+    a, _ = augment_sample(s, views, Augment(rotate=False, scale=0.0, color_drop=1.0), TINY, torch.Generator().manual_seed(0))
     assert np.allclose(a.voxels.feats, a.voxels.feats[0]) and np.array_equal(s.voxels.feats, feats)
 
 
@@ -178,7 +179,7 @@ def test_an_augmented_killed_run_resumes_bit_for_bit(scenes, tmp_path):
         assert torch.equal(v, resumed.model.state_dict()[k]), k
     cols = [c for c in METRIC_COLUMNS if c != "seconds"]
     pd.testing.assert_frame_equal(whole.metrics[cols], resumed.metrics[cols])
-    plain = train(TINY, scenes, scenes[:1], TrainParams(epochs=2, num_views=3, seed=5,
+    plain = train(TINY, scenes, scenes[:1], TrainParams(augment=NO_AUGMENT, epochs=2, num_views=3, seed=5,
                                                         progress=False), str(tmp_path / "plain"))
     a, b = plain.model.state_dict(), whole.model.state_dict()
     assert any(not torch.equal(a[k], b[k]) for k in a)  # augmentation changed the run
@@ -200,7 +201,7 @@ def test_the_train_config_documents_and_enables_each_augmentation():
                    "train.augment.color_shift=0", "train.augment.color_noise=0",
                    "train.augment.color_drop=0", "train.augment.random_view_count=false"],
                   config_name="train")
-    assert augment_params(off.train.augment) == Augment() == augment_params(None)
+    assert augment_params(off.train.augment) == NO_AUGMENT == augment_params(None)
 
 
 def test_lr_schedules_and_their_run_identity():
@@ -219,7 +220,7 @@ def test_a_poly_schedule_run_with_the_fine_route_resumes_bit_for_bit(scenes, tmp
     from dataclasses import replace
 
     net = replace(TINY, sp_block=replace(TINY.sp_block, fine_route="head", fine_init=4.0))
-    params = TrainParams(epochs=2, num_views=2, checkpoint_every=1, seed=7, progress=False,
+    params = TrainParams(augment=NO_AUGMENT, epochs=2, num_views=2, checkpoint_every=1, seed=7, progress=False,
                          lr_schedule="poly")
     whole = train(net, scenes[:2], [], params, str(tmp_path / "whole"), resume=False)
     with pytest.raises(Kill):  # mid-schedule: lr(2 of 4) differs from lr(0) and lr(3)
@@ -255,7 +256,7 @@ def test_a_planted_last_pt_is_refused_and_its_code_never_runs(scenes, tmp_path):
     out = tmp_path / "run"
     out.mkdir()
     (out / STATE_FILE).write_bytes((tmp_path / "payload.pt").read_bytes())
-    params = TrainParams(epochs=1, num_views=2, progress=False)
+    params = TrainParams(augment=NO_AUGMENT, epochs=1, num_views=2, progress=False)
     with pytest.raises(ValueError, match=r"last\.pt: refusing to load .*resume=false"):
         train(TINY, scenes[:1], [], params, str(out), resume=True)
     assert not marker.exists()  # ... the resume path does not
@@ -264,7 +265,7 @@ def test_a_planted_last_pt_is_refused_and_its_code_never_runs(scenes, tmp_path):
 def test_last_pt_holds_only_what_weights_only_loads(scenes, tmp_path):
     from tasks.nn.training import STATE_FILE
 
-    params = TrainParams(epochs=1, num_views=2, checkpoint_every=1, progress=False)
+    params = TrainParams(augment=NO_AUGMENT, epochs=1, num_views=2, checkpoint_every=1, progress=False)
     train(TINY, scenes[:1], [], params, str(tmp_path))
     state = torch.load(tmp_path / STATE_FILE, weights_only=True)
     assert set(state) >= {"model", "optimizer", "generator", "torch_rng", "run"}
