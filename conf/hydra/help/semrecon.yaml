@@ -7,8 +7,8 @@ footer: |
     semrecon run                                     # synthetic room, ICP tracker
     semrecon run tracker=groundtruth tsdf.voxel_size=0.01
     semrecon run -m tsdf.voxel_size=0.02,0.04        # a sweep (Hydra multirun)
-    semrecon run dataset=redwood dataset.root=../shared/data/augmented_icl_livingroom1/clean_211frames \
-        scoring.reference_trajectory=../shared/data/augmented_icl_livingroom1/clean_211frames/open3d_estimated_trajectory.log
+    semrecon run dataset=redwood dataset.root=/data/livingroom1/clean_211frames \
+        scoring.reference_trajectory=/data/livingroom1/clean_211frames/open3d_estimated_trajectory.log
     semrecon run dataset=scannet dataset.root=/data/scannet dataset.scene=scene0000_00
   Artifacts live in paths.store (local path or fsspec URL); a rerun reuses every step whose inputs
   and config subtree are unchanged. Show the composed config with --cfg job.
