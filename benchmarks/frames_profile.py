@@ -29,6 +29,8 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import flows  # noqa: E402,F401  (first, as in a run: its environment, e.g. numpy's BLAS threads, before numpy loads)
+
 # (label, (module file suffix, function name) alternatives): the parts of the step, by the
 # functions that do them in this or an earlier version of the renderer
 PARTS = [
