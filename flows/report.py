@@ -53,26 +53,6 @@ def render_points(vertices: np.ndarray, colors: np.ndarray, size: tuple[int, int
     return img
 
 
-def trajectory_image(estimated: np.ndarray, ground_truth: np.ndarray | None, size: int = 270) -> np.ndarray:
-    """Top view of camera positions (the two axes of largest spread): estimate blue, ground truth green."""
-    import cv2
-
-    img = np.full((size, size, 3), 255, np.uint8)
-    tracks = [t for t in (ground_truth, estimated) if t is not None]
-    pts = np.concatenate([t[np.isfinite(t).all(1)] for t in tracks]) if tracks else np.zeros((0, 3))
-    if len(pts) < 2:
-        return img
-    axes = np.argsort(-np.ptp(pts, 0))[:2]
-    lo, span = pts[:, axes].min(0), max(np.ptp(pts[:, axes], 0).max(), 1e-6)
-    for track, color in ((ground_truth, (60, 170, 60)), (estimated, (40, 90, 220))):
-        if track is None:
-            continue
-        t = track[np.isfinite(track).all(1)][:, axes]
-        xy = (20 + (t - lo) / span * (size - 40)).astype(np.int32)
-        cv2.polylines(img, [xy.reshape(-1, 1, 2)], False, color, 2)
-    return img
-
-
 def write_png(path: str, rgb: np.ndarray) -> str:
     import cv2
 

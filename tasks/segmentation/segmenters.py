@@ -27,8 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from tasks.geometry.camera import PinholeCamera
-from tasks.segmentation.geometric_segmentation import GeometricSegParams, filter_instances, geometric_mask, segment_depth
+from tasks.segmentation.geometric_segmentation import filter_instances, geometric_mask
 from tasks.segmentation.segmenter_interface import OracleSegmenter, SegmentationResult
 from tasks.segmentation.segmenter_sim import SimulatedParams, SimulatedSegmenter
 
@@ -94,10 +93,3 @@ def filter_segmentation(seg: SegmentationResult, depth_segments: np.ndarray,
                             params.min_support_px).astype(np.int32)
     prob = np.where(inst > 0, seg.probability_map, 0).astype(np.float32)
     return dataclasses.replace(seg, instance_map=inst, probability_map=prob)
-
-
-def filtered_from_depth(seg: SegmentationResult, depth: np.ndarray, camera: PinholeCamera,
-                        geo: GeometricSegParams = GeometricSegParams(),
-                        params: FilterParams = FilterParams()) -> SegmentationResult:
-    """R* with the depth segmentation computed here (``segment_depth(depth, camera, geo)``)."""
-    return filter_segmentation(seg, segment_depth(depth, camera, geo), params)
