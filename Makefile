@@ -13,6 +13,8 @@ $(STAMP): pyproject.toml
 	# torch first, pinned: the CPU wheel on local disk (an unpinned torch pulls a multi-GB CUDA build)
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e ".[test]"
+	# numba's kernels compiled into its cache now, as an installer compiles, not in the first run
+	$(PY) -m flows.precompile
 	touch $(STAMP)
 
 setup: $(STAMP)
