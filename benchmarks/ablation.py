@@ -33,6 +33,9 @@ network with the finest-level route of the views (``SPBlockConfig.fine_route``);
 views at the mesh vertices in that route (``SPBlockConfig.fine_sampling``); with
 ``--network-3d small-fine-3d --out outputs/ablation-fine`` it reuses that run's 3D variants. ``--test-views`` gives the network more
 (or fewer) views per held-out scene than it trained with (label fusion fuses every keyframe).
+``--mask-views P`` trains the (b)-(d) network with the simulated segmenter's consistent masks as
+its views in a share P of the iterations (``train.mask_views``; folders ``...-mv<P>``); the 3D
+variant has no views and keeps its folders.
 
 Everything is cached in the store (scenes, network steps) and in ``--out`` (one training folder
 per variant and seed, resumed when present), so a rerun only recomputes what changed.
@@ -88,6 +91,9 @@ def parse_args(argv=None):
     p.add_argument("--class-balance", type=float, default=None,
                    help="cross-entropy class weights frequency^-b (default: conf/train.yaml's "
                         "train.class_balance); other than 0 adds -cb<b> to the folder")
+    p.add_argument("--mask-views", type=float, default=0.0,
+                   help="share of the (b)-(d) network's training iterations with the simulated "
+                        "segmenter's consistent masks as views (train.mask_views)")
     p.add_argument("--no-augment", action="store_true",
                    help="train without conf/train.yaml's train.augment (the runs before it)")
     p.add_argument("--out", default=os.path.join(ROOT, "outputs", "ablation"))
@@ -106,19 +112,22 @@ def train_variant(cfg, samples, preset: str, seed: int, args) -> str:
                else args.class_balance)
     if balance:
         suffix += f"-cb{balance:g}"
+    mask_views = args.mask_views if network_config(preset).use_2d else 0.0
+    if mask_views:
+        suffix += f"-mv{mask_views:g}"
     folder = os.path.join(args.out, f"{preset}-seed{seed}{suffix}")
     path = os.path.join(folder, "model.pt")
     params = TrainParams(epochs=args.epochs, num_views=args.num_views, seed=seed,
                          lr=float(cfg.train.lr), momentum=float(cfg.train.momentum),
                          weight_decay=float(cfg.train.weight_decay), checkpoint_every=20,
                          progress=False, augment=augment, lr_schedule=schedule,
-                         class_balance=balance)
+                         class_balance=balance, mask_views=mask_views)
     t0 = time.perf_counter()
     res = train(network_config(preset), samples, [], params, folder, resume=True)
     save_checkpoint(path, res.model, network_config(preset),
                     {"train_seeds": list(args.train_seeds), "seed": seed, "epochs": args.epochs,
                      "augment": dataclasses.asdict(augment), "lr_schedule": schedule,
-                     "class_balance": balance})
+                     "class_balance": balance, "mask_views": mask_views})
     print(f"  trained {preset} seed {seed}: final loss {res.metrics['train_loss'].iloc[-1]:.4f} "
           f"({time.perf_counter() - t0:.0f} s)", flush=True)
     return path
@@ -142,8 +151,9 @@ def main(argv=None) -> None:
                        config_name="train")
     print(f"building {len(args.train_seeds)} training scenes ...", flush=True)
     # one set of samples for both presets: "-3d" has the same voxel size and ignores the views
+    with_masks = args.mask_views > 0  # the masks of train.mask_segmenter (simulated)
     samples = build_samples(cfg, args.train_seeds, network_config(args.network),
-                            os.path.join(args.out, "train_scenes"))
+                            os.path.join(args.out, "train_scenes"), with_masks=with_masks)
     pooled: dict[str, dict[int, np.ndarray]] = {v: {} for v in ORDER}
     test_views = args.num_views if args.test_views is None else args.test_views
     for seed in args.seeds:
@@ -176,7 +186,7 @@ def main(argv=None) -> None:
     print(f"\n{len(args.train_seeds)} training scenes (seeds {args.train_seeds[0]}..), "
           f"{len(args.test_seeds)} held-out (seeds {args.test_seeds[0]}..), preset {args.network}, "
           f"{args.epochs} epochs, {args.num_views} views ({test_views} when testing), "
-          f"training seeds {args.seeds}")
+          f"training seeds {args.seeds}" + (f", mask views {args.mask_views:g}" if args.mask_views else ""))
     print(table.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
     print("\nper-class IoU % (Table II layout; confusions pooled over held-out scenes and seeds)")
     print(per_class.to_string())

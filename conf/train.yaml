@@ -29,6 +29,12 @@ train:
   momentum: 0.9
   class_balance: 0.0         # cross-entropy class weights proportional to frequency^-b (0: unweighted;
                              # wall + floor are ~76 % of the voxels: benchmarks/overfit.py)
+  mask_views: 0.0            # share of a scene's training iterations whose views are the masks of
+                             # train.mask_segmenter (the consistent masks, with their probabilities)
+                             # instead of ground-truth labels: the network meets wrong masks in
+                             # training (0: ground truth only, the paper). Costs each training scene
+                             # a run of the segment and masks steps (cached).
+  mask_segmenter: simulated  # a conf/segmenter group
   weight_decay: 0.0001
   batch_scenes: 1            # scenes per iteration
   num_views: 5               # random keyframes per scene per iteration (spread ones at evaluation)

@@ -87,6 +87,7 @@ RANGES: dict[str, Check] = {
     "train.epochs": integer(1), "train.lr": positive, "train.momentum": UNIT, "train.weight_decay": at_least(0),
     "train.lr_schedule": one_of("constant", "poly", "cosine"), "train.batch_scenes": integer(1),
     "train.num_views": integer(1), "train.target_distance_m": positive, "train.checkpoint_every": integer(0),
+    "train.mask_views": UNIT, "train.mask_segmenter": one_of("simulated", "oracle"),  # masks from 2D labels
 }
 
 # Required values (``???`` in the YAML) and what to give.

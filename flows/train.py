@@ -7,11 +7,14 @@ rendering and fusing again. A scene's sample is then read from the artifacts: th
 vertices and colours voxelised (``voxelize_points``, origin 0 = the SP-Block's), targets from the
 ground-truth vertex labels (nearest ground-truth vertex within ``train.target_distance_m``), and
 per keyframe the frames' ground-truth label maps with probability 1 (the paper trains on
-ground-truth 2D labels), depth and poses.
+ground-truth 2D labels), depth and poses. With ``train.mask_views`` > 0 each training scene also
+runs the segment and masks steps with ``train.mask_segmenter`` (the simulated segmenter), and its
+sample keeps the consistent masks of the same keyframes beside the labels.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import time
@@ -21,6 +24,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from flows import config as _config  # noqa: F401  (registers the resolvers)
+from flows.config import CONF_DIR
 from flows import datasets
 from flows.reconstruct import reconstruct
 from flows.artifacts import read_camera
@@ -80,9 +84,30 @@ def sample_from_artifacts(name: str, frames, poses, tsdf, network: NetworkConfig
     return SceneSample(name, vox, targets, keyframes, points=points)
 
 
-def build_samples(cfg: DictConfig, seeds, network: NetworkConfig, output_dir: str
-                  ) -> list[SceneSample]:
-    """Reconstruct (or reuse) the scene of each seed and read its sample."""
+def mask_scene_config(cfg: DictConfig, seed: int) -> DictConfig:
+    """``scene_config`` with the segmenter group ``train.mask_segmenter`` and the network off: the
+    run that gives a training scene its masks (frames, poses and TSDF are the cached ones: the
+    segmenter is not in their keys)."""
+    scene = scene_config(cfg, seed)
+    with open_dict(scene):
+        scene.segmenter = OmegaConf.load(os.path.join(CONF_DIR, "segmenter", f"{cfg.train.mask_segmenter}.yaml"))
+        scene.network.checkpoint = None
+    return scene
+
+
+def mask_keyframes(sample: SceneSample, masks) -> Keyframes:
+    """``sample``'s keyframes with the consistent masks and their probabilities as the maps."""
+    kf = sample.keyframes
+    labels, probabilities = masks["labels"][:].astype(np.int64), masks["probability"][:].astype(np.float32)
+    if len(labels) != len(kf):
+        raise ValueError(f"{sample.name}: {len(labels)} masks for {len(kf)} keyframes")
+    return Keyframes(labels=labels, probabilities=probabilities, poses=kf.poses, camera=kf.camera, depth=kf.depth)
+
+
+def build_samples(cfg: DictConfig, seeds, network: NetworkConfig, output_dir: str,
+                  with_masks: bool = False) -> list[SceneSample]:
+    """Reconstruct (or reuse) the scene of each seed and read its sample (``with_masks``: and its
+    ``mask_keyframes``, from a second run with the mask segmenter)."""
     if cfg.tracker.method != "groundtruth":
         # targets come from the ground-truth mesh: the reconstruction must be in its frame
         raise ValueError("training scenes need tracker=groundtruth (the mesh in the ground truth's frame)")
@@ -95,6 +120,12 @@ def build_samples(cfg: DictConfig, seeds, network: NetworkConfig, output_dir: st
         groups = {k: store.open(run.outcomes[k].ref) for k in ("frames", "poses", "tsdf")}
         s = sample_from_artifacts(f"{scene.dataset.name}/{datasets.scene_id(scene.dataset)}", **groups,
                                   network=network, target_distance_m=float(cfg.train.target_distance_m))
+        if with_masks:
+            masked = reconstruct(mask_scene_config(cfg, seed), os.path.join(output_dir, "scenes", f"seed{int(seed)}-masks"))
+            keys = store.open(masked.outcomes["segment"].ref)["keyframes"][:]
+            if not np.array_equal(keys, groups["poses"]["keyframes"][:]):
+                raise ValueError(f"{s.name}: the masks run chose other keyframes than the labels")
+            s = dataclasses.replace(s, mask_keyframes=mask_keyframes(s, store.open(masked.outcomes["masks"].ref)))
         log.info("[train] scene seed %s: %d voxels, %d keyframes (%.1f s)", seed, len(s.voxels),
                  len(s.keyframes), time.perf_counter() - t0)
         samples.append(s)
@@ -119,7 +150,8 @@ def train_params(t: DictConfig) -> TrainParams:
                        checkpoint_every=int(t.checkpoint_every), progress=bool(t.progress),
                        augment=augment_params(t.get("augment")),
                        lr_schedule=str(t.get("lr_schedule", "constant")),
-                       class_balance=float(t.get("class_balance", 0.0)))
+                       class_balance=float(t.get("class_balance", 0.0)),
+                       mask_views=float(t.get("mask_views", 0.0)))
 
 
 @dataclass
@@ -138,7 +170,8 @@ def run_training(cfg: DictConfig, output_dir: str) -> TrainingRun:
     t = cfg.train
     network = network_config(str(t.network))
     t0 = time.perf_counter()
-    train_set = build_samples(cfg, list(t.scenes), network, output_dir)
+    train_set = build_samples(cfg, list(t.scenes), network, output_dir,
+                              with_masks=float(t.get("mask_views", 0.0)) > 0 and network.use_2d)
     val_set = build_samples(cfg, list(t.val_scenes), network, output_dir)
     build_seconds = time.perf_counter() - t0
     result = train(network, train_set, val_set, train_params(t), str(t.checkpoint_dir),

@@ -46,6 +46,8 @@ class SceneSample:
     keyframes: Keyframes | None = None
     points: tuple | None = None  # (P, 3) m, (P, C) features, (P,) train ids: re-voxelised by
     #                              geometric augmentation (None: the voxel centres are)
+    mask_keyframes: Keyframes | None = None  # the same keyframes with a segmenter's masks instead
+    #                              of ground-truth labels (``TrainParams.mask_views``)
 
     def __post_init__(self) -> None:
         if len(self.targets) != len(self.voxels):
@@ -54,3 +56,7 @@ class SceneSample:
             p, f, t = self.points
             if not (len(p) == len(f) == len(t)) or f.shape[1] != self.voxels.feats.shape[1]:
                 raise ValueError(f"{self.name}: points, features and targets do not match")
+        if self.mask_keyframes is not None and (
+                self.keyframes is None or len(self.mask_keyframes) != len(self.keyframes)
+                or not np.array_equal(self.mask_keyframes.poses, self.keyframes.poses)):
+            raise ValueError(f"{self.name}: the masks' keyframes are not the label keyframes")

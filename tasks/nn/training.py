@@ -60,6 +60,11 @@ class TrainParams:
     ``class_balance``: cross-entropy class weights ``f_c ** -class_balance`` from the training
     scenes' voxel target frequencies ``f_c`` (0: unweighted, the paper; 0.5: inverse square
     root; 1: inverse frequency), scaled so the voxel-weighted mean weight is 1 (``class_weights``).
+    ``mask_views``: the share of a scene's training iterations whose views are a segmenter's masks
+    (``SceneSample.mask_keyframes``: the simulated segmenter's consistent masks, with their
+    probabilities) instead of ground-truth labels, so that the network meets wrong masks in
+    training and learns when not to trust one; drawn per scene and iteration (0: ground truth
+    only, the paper).
     Walls and floors are ~75 % of the synthetic rooms' voxels: unweighted, 200 iterations on 20
     rooms fit them and little else (``benchmarks/overfit.py``)."""
 
@@ -75,8 +80,11 @@ class TrainParams:
     augment: Augment = field(default_factory=lambda: Augment())
     lr_schedule: str = "constant"
     class_balance: float = 0.0
+    mask_views: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.mask_views <= 1.0:
+            raise ValueError(f"mask_views must be in [0, 1], got {self.mask_views}")
         if self.class_balance < 0:
             raise ValueError(f"class_balance must be >= 0, got {self.class_balance}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -95,6 +103,8 @@ class TrainParams:
             d.pop("epochs")
         if not self.class_balance:  # unweighted: the identity of the runs before weights
             d.pop("class_balance")
+        if not self.mask_views:  # ground-truth views only: the identity of the runs before masks
+            d.pop("mask_views")
         return d
 
     def lr_at(self, iteration: int, total: int) -> float:
@@ -156,23 +166,32 @@ def surface_of(samples: Sequence[SceneSample], model: SemanticReconNet | None = 
 
 
 def scene_views(model: SemanticReconNet, sample: SceneSample, num_views: int, mode: str,
-                generator: torch.Generator | None = None) -> Views | None:
-    """The views the network sees for ``sample`` (None for the 3D branch alone)."""
-    if model.sp_block is None or sample.keyframes is None or num_views <= 0:
+                generator: torch.Generator | None = None, keyframes: Keyframes | None = None
+                ) -> Views | None:
+    """The views the network sees for ``sample`` (None for the 3D branch alone), from
+    ``keyframes`` (default: the sample's ground-truth label keyframes)."""
+    keyframes = sample.keyframes if keyframes is None else keyframes
+    if model.sp_block is None or keyframes is None or num_views <= 0:
         return None
-    index = select_views(len(sample.keyframes), num_views, mode, generator)
-    return sample.keyframes.views(index, model.config) if len(index) else None
+    index = select_views(len(keyframes), num_views, mode, generator)
+    return keyframes.views(index, model.config) if len(index) else None
 
 
 def training_views(model: SemanticReconNet, sample: SceneSample, params: "TrainParams",
                    gen: torch.Generator) -> Views | None:
     """A training iteration's views of ``sample``: ``num_views`` random keyframes, or a uniform
-    count in 1..num_views (``augment.random_view_count``)."""
+    count in 1..num_views (``augment.random_view_count``); the segmenter's masks instead of the
+    labels in a ``mask_views`` share of the iterations. Nothing is drawn for an option that is
+    off, so the runs from before an option keep their random streams."""
+    if model.sp_block is None or sample.keyframes is None:
+        return None
+    keyframes = sample.keyframes
+    if params.mask_views > 0 and torch.rand((), generator=gen).item() < params.mask_views:
+        keyframes = sample.mask_keyframes
     n = params.num_views
-    if params.augment.random_view_count and n > 1 and model.sp_block is not None \
-            and sample.keyframes is not None:
+    if params.augment.random_view_count and n > 1:
         n = int(torch.randint(1, n + 1, (1,), generator=gen).item())
-    return scene_views(model, sample, n, "random", gen)
+    return scene_views(model, sample, n, "random", gen, keyframes)
 
 
 # -- evaluation -----------------------------------------------------------------------------------
@@ -285,6 +304,11 @@ def train(config: NetworkConfig, train_scenes: Sequence[SceneSample],
 
     if not train_scenes:
         raise ValueError("no training scenes")
+    if params.mask_views > 0:
+        unmasked = [s.name for s in train_scenes if s.mask_keyframes is None]
+        if unmasked and config.use_2d:
+            raise ValueError(f"mask_views={params.mask_views} needs each training scene's masks "
+                             f"(SceneSample.mask_keyframes); none for {', '.join(unmasked[:3])}")
     t_call = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
     state_path = os.path.join(out_dir, STATE_FILE)

@@ -43,3 +43,22 @@ def test_train_builds_the_scenes_trains_exports_and_a_second_run_reuses_everythi
     again, _ = load_model(tmp_path / "model.pt")
     for k, v in model.state_dict().items():
         assert (again.state_dict()[k] == v).all(), k
+
+
+def test_with_masks_a_training_scene_keeps_the_simulated_segmenters_consistent_masks(tmp_path):
+    from flows.config import compose
+    from flows.train import build_samples
+    from tasks.nn.network_config import network_config
+
+    cfg = compose([*TINY_SCENES, "runner.progress=false", f"paths.store={tmp_path / 'store'}",
+                   f"paths.outputs={tmp_path / 'out'}"], config_name="train")
+    (plain,) = build_samples(cfg, [11], network_config("tiny"), str(tmp_path / "out"))
+    (s,) = build_samples(cfg, [11], network_config("tiny"), str(tmp_path / "out"), with_masks=True)
+    assert plain.mask_keyframes is None
+    kf, mk = s.keyframes, s.mask_keyframes
+    assert len(mk) == len(kf) == 4 and (mk.poses == kf.poses).all() and (mk.depth == kf.depth).all()
+    assert set(kf.probabilities.ravel()) <= {0.0, 1.0}  # ground truth: certain where labelled
+    assert 0.0 < mk.probabilities.max() <= 1.0 and mk.probabilities.min() >= 0.0
+    labelled = (mk.labels > 0) & (kf.labels > 0)
+    agree = (mk.labels == kf.labels)[labelled].mean()
+    assert 0.3 < agree < 1.0  # the masks are a segmenter's: mostly right, not the ground truth
