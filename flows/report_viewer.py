@@ -28,14 +28,23 @@ _CONFIG = {"displaylogo": False, "responsive": True, "modeBarButtonsToRemove": [
 
 
 def write_plotly_js(folder: str) -> str:
-    """``folder/plotly.min.js`` (copied from the plotly package unless already there); returns its path."""
+    """``folder/plotly.min.js`` from the plotly package, unless already there; returns its path.
+    A hard link to the package's file where both are on one file system (4.8 MB a run folder
+    otherwise, 480 MB for a batch of 100 scenes), else a copy. Either way it is written under a
+    temporary name and renamed, so a killed run never leaves a half file, and nothing ever
+    writes into it (which would write into the package's file through the link)."""
     source = resources.files("plotly") / "package_data" / PLOTLY_JS
     target = os.path.join(folder, PLOTLY_JS)
     os.makedirs(folder, exist_ok=True)
     if not os.path.isfile(target) or os.path.getsize(target) != source.stat().st_size:
         tmp = f"{target}.partial-{os.getpid()}"
-        with source.open("rb") as src, open(tmp, "wb") as dst:
-            shutil.copyfileobj(src, dst)
+        if os.path.lexists(tmp):  # a killed run's, maybe a link: removed, never opened for writing
+            os.remove(tmp)
+        try:
+            os.link(str(source), tmp)
+        except OSError:  # another file system, or links refused: a copy
+            with source.open("rb") as src, open(tmp, "wb") as dst:
+                shutil.copyfileobj(src, dst)
         os.replace(tmp, target)
     return target
 

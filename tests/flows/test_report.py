@@ -95,3 +95,18 @@ def test_the_point_splat_draws_nearer_points_over_farther_ones():
     centre = img[45:55, 45:55].reshape(-1, 3)
     assert (centre[:, 0] > centre[:, 2]).all()  # red over blue
     assert (img[2:8, 2:8] < 250).any()  # the lower square's corners still show
+
+
+def test_plotly_js_is_linked_not_copied_where_it_can_be(tmp_path):
+    from importlib import resources
+
+    from flows.report_viewer import write_plotly_js
+
+    source = resources.files("plotly") / "package_data" / "plotly.min.js"
+    (tmp_path / "run1").mkdir()
+    (tmp_path / "run1" / f"plotly.min.js.partial-{os.getpid()}").write_bytes(b"a killed run's")
+    a, b = write_plotly_js(str(tmp_path / "run1")), write_plotly_js(str(tmp_path / "run2"))
+    assert open(a, "rb").read() == open(b, "rb").read() == source.read_bytes()
+    if os.stat(a).st_dev == os.stat(str(source)).st_dev:  # one file system: no copy at all
+        assert os.path.samefile(a, str(source)) and os.path.samefile(b, str(source))
+    assert not [f for f in os.listdir(tmp_path / "run1") if "partial" in f]
