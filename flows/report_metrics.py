@@ -70,6 +70,7 @@ METRICS: tuple[tuple[str, str, str, str], ...] = (
     ("semantics", "gt_vertices_reconstructed_share", "share", "ground-truth vertices with a reconstructed vertex near them"),
     ("semantics", "gt_vertices_observed_share", "share", "ground-truth vertices the frames saw"),
     ("timing", "wall_seconds", "s", "the run's steps and outputs, end to end"),
+    ("timing", "tracking_compile_seconds", "s", "the tracker's numba kernels compiled or loaded, before the timed frames"),
     ("run", "dataset", "", "dataset reader"),
     ("run", "scene", "", "scene"),
     ("run", "num_frames", "count", "frames in the sequence"),

@@ -1,7 +1,10 @@
 """A run's report.html in a real browser (headless Chromium): the page logs no JavaScript error, the
 mesh viewer draws the mesh (its screenshot region is not blank), turns when dragged and switches to
-the semantic labels. Screenshots are kept under the test's tmp dir, their paths printed (pytest -s)."""
+the semantic labels; the trajectory plot draws the ATE-aligned estimate on the ground truth; the
+legend names the classes. Screenshots are kept under the test's tmp dir, or under
+``$SEMRECON_SCREENSHOTS`` when set (CI's artifacts), their paths printed (pytest -s)."""
 
+import os
 import time
 
 import numpy as np
@@ -9,6 +12,7 @@ import pytest
 
 from flows.reconstruct import reconstruct
 from tests.flows.browser import Page, find_chromium
+from tests.flows.test_unlabelled_semantics import SHARED_LIVINGROOM
 
 pytestmark = pytest.mark.skipif(find_chromium() is None, reason="no Chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)")
 
@@ -41,6 +45,19 @@ def _wait_drawn(page: Page, box: dict, timeout_s: float = 60.0) -> np.ndarray:
         time.sleep(0.5)
 
 
+# The top view's traces as plotly drew them: {trace name: (x, y)}.
+TRAJECTORY = ("(()=>{const g=document.getElementById('trajectory_0');"
+              "return g?Object.fromEntries(g.data.map(t=>[t.name,[t.x,t.y]])):null})()")  # fmt: skip
+LEGEND_CLASSES = "Array.from(document.querySelectorAll('table.legend td.l')).map(td=>td.textContent)"
+
+
+def _screenshots(tmp_path, name):
+    root = os.environ.get("SEMRECON_SCREENSHOTS")
+    shots = (tmp_path / "screenshots") if not root else __import__("pathlib").Path(root) / name
+    shots.mkdir(parents=True, exist_ok=True)
+    return shots
+
+
 def _open_report(out, shots, name):
     with Page(f"file://{out}/report.html", width=1400, height=1000) as page:
         assert page.evaluate("typeof Plotly") == "object"  # the bundled plotly.min.js loaded from disk
@@ -62,26 +79,42 @@ def _open_report(out, shots, name):
             time.sleep(1.0)
             semantic = _pixels(page.screenshot(clip=box))
             (shots / f"{name}_viewer_semantic.png").write_bytes(page.screenshot(clip=box))
-        return page.errors, semantic, turned
+        return page.errors, semantic, turned, page.evaluate(TRAJECTORY), page.evaluate(LEGEND_CLASSES)
 
 
 def test_the_report_of_a_run_draws_a_viewer_that_turns_and_logs_no_javascript_error(small_cfg, tmp_path):
-    shots = tmp_path / "screenshots"
-    shots.mkdir()
+    shots = _screenshots(tmp_path, "default")
     out = tmp_path / "run"
-    reconstruct(small_cfg(), str(out))
-    errors, semantic, turned = _open_report(out, shots, "default")
+    run = reconstruct(small_cfg(), str(out))
+    errors, semantic, turned, trajectory, legend = _open_report(out, shots, "default")
     assert errors == []
     assert semantic is not None and _changed_share(semantic, turned) > 0.02  # the labels button recolours the mesh
+    # the estimate drawn on the ground truth: as far from it as the ATE says, not a separate curve
+    (gx, gy), (ex, ey) = trajectory["ground truth"], trajectory["estimate (ATE-aligned)"]
+    gap = np.hypot(np.subtract(gx, ex), np.subtract(gy, ey))
+    assert len(gx) == len(ex) == 16 and gap.max() < 10 * run.metrics["ate_rmse_m"] + 1e-4
+    assert "wall" in legend and len(legend) >= 3
     print("screenshots:", *sorted(str(p) for p in shots.iterdir()), sep="\n  ")
 
 
 def test_the_report_of_a_run_without_semantics_opens_without_error(small_cfg, tmp_path):
-    shots = tmp_path / "screenshots"
-    shots.mkdir()
+    shots = _screenshots(tmp_path, "no_semantics")
     out = tmp_path / "run"
     reconstruct(small_cfg("segmenter=none"), str(out))
-    errors, semantic, _ = _open_report(out, shots, "no_semantics")
-    assert errors == [] and semantic is None  # no semantic button
+    errors, semantic, _, trajectory, legend = _open_report(out, shots, "no_semantics")
+    assert errors == [] and semantic is None and legend == []  # no semantic button, no legend
+    assert set(trajectory) == {"ground truth", "estimate (ATE-aligned)"}
     print("screenshots:", *sorted(str(p) for p in shots.iterdir()), sep="\n  ")
 
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.isdir(SHARED_LIVINGROOM), reason="../shared/data (livingroom1) is not present")
+def test_the_report_of_real_livingroom1_frames_without_semantics(small_cfg, tmp_path):
+    shots = _screenshots(tmp_path, "livingroom1")
+    out = tmp_path / "run"
+    reconstruct(small_cfg("dataset=redwood", f"dataset.root={SHARED_LIVINGROOM}", "dataset.stride=2",
+                          "dataset.max_frames=60", "segmenter=none", "tsdf.voxel_size=0.02"), str(out))
+    errors, semantic, _, trajectory, legend = _open_report(out, shots, "livingroom1")
+    assert errors == [] and semantic is None and legend == []
+    assert trajectory  # the camera path, drawn with or without a reference trajectory
+    print("screenshots:", *sorted(str(p) for p in shots.iterdir()), sep="\n  ")
