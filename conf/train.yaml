@@ -21,7 +21,8 @@ train:
   scenes: [1000, 1001]       # synthetic seeds (the demo scene is seed 0)
   val_scenes: [2000]
   network: small-fine-pts    # preset of tasks/nn/network_config.py: paper, mid, small, small-fine,
-                             # small-fine-pts (the shipped file's), tiny, ...; a -3d suffix: 3D branch only
+                             # small-fine-pts (the shipped file's), tiny, ...; a -3d suffix: 3D branch only;
+                             # then -sn: the 3D branch normalised per scene (MinkUNetConfig.norm)
   epochs: 10
   lr: 0.01                   # SGD, as the paper
   lr_schedule: constant      # constant (the paper) | poly (lr (1 - i/T)^0.9) | cosine, over T = all

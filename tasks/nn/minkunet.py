@@ -38,6 +38,9 @@ from tasks.nn.sparse import (SparseBatchNorm, SparseConv3d, SparseConvTranspose3
 NUM_LEVELS = 5  # encoder levels 0..4, tensor stride 2**l
 
 
+NORMS = ("batch", "scene")
+
+
 @dataclass(frozen=True)
 class MinkUNetConfig:
     """``planes``/``layers``: 8 entries, encoder stages 1..4 then decoder stages 5..8, as
@@ -48,7 +51,12 @@ class MinkUNetConfig:
     it a voxel's occupancy only reaches the network multiplied by its (centred) colour: with
     constant colour the stem's output is 0 everywhere, BatchNorm + ReLU keep it 0, and the
     network cannot learn from geometry at all (``benchmarks/overfit.py``,
-    ``tests/nn/test_overfit.py``)."""
+    ``tests/nn/test_overfit.py``). ``norm``: ``"batch"`` (BatchNorm: batch statistics in
+    training, running averages at test) or ``"scene"`` (every scene normalised by its own voxels'
+    statistics, in training and at test: ``sparse_layers.scene_norm``). Trained one scene per
+    iteration, BatchNorm normalises each scene by its own statistics in training but by one
+    average at test, and the 3D branch alone lost 0.07 val mIoU to that
+    (``benchmarks/batchnorm_check.py``)."""
 
     in_channels: int = 3
     num_classes: int = 20
@@ -61,8 +69,11 @@ class MinkUNetConfig:
     bn_momentum: float = 0.1
     head_extra_channels: int = 0
     constant_input: bool = False
+    norm: str = "batch"
 
     def __post_init__(self) -> None:
+        if self.norm not in NORMS:
+            raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
         if len(self.planes) != 8 or len(self.layers) != 8:
             raise ValueError("planes and layers need 8 entries (4 encoder + 4 decoder stages)")
         if len(self.extra_channels) != NUM_LEVELS:
@@ -169,6 +180,9 @@ class MinkUNet(nn.Module):
             setattr(self, f"block{i + 1}", make_layer(p[i] + skip[3 - j], p[i], n[i], m))
             up_in = p[i]
         self.final = SubMConv3d(p[7] + cfg.head_extra_channels, cfg.num_classes, 1, bias=True)
+        for m in self.modules():
+            if isinstance(m, SparseBatchNorm):
+                m.per_scene = cfg.norm == "scene"
 
     @property
     def level_channels(self) -> tuple[int, ...]:

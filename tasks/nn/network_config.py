@@ -206,17 +206,22 @@ NETWORK_PRESETS: dict[str, NetworkConfig] = {
 
 def network_config(name: str, **overrides) -> NetworkConfig:
     """A preset by name (``paper``, ``mid``, ``tiny``, ``small``, ``small-fine``, ...; ``-3d``
-    suffix: 3D branch only), fields
-    overridden by keyword (e.g. ``minkunet=minkunet_config("minkunet18a")``)."""
+    suffix: 3D branch only; then ``-sn``: the 3D branch's norms per scene, ``MinkUNetConfig.norm
+    = "scene"``, e.g. ``small-fine-3d-sn``), fields overridden by keyword (e.g.
+    ``minkunet=minkunet_config("minkunet18a")``)."""
     key = name.lower()
-    three_d = key.endswith("-3d")
-    base = key[:-3] if three_d else key
+    scene_norm = key.endswith("-sn")
+    base = key[:-3] if scene_norm else key
+    three_d = base.endswith("-3d")
+    base = base[:-3] if three_d else base
     if base not in NETWORK_PRESETS:
         raise KeyError(f"unknown network preset {name!r}; have "
-                       f"{sorted(NETWORK_PRESETS)} (and their -3d variants)")
+                       f"{sorted(NETWORK_PRESETS)} (and their -3d, -sn and -3d-sn variants)")
     cfg = replace(NETWORK_PRESETS[base], name=key)
     if three_d:
         cfg = replace(cfg, use_2d=False)
+    if scene_norm:
+        cfg = replace(cfg, minkunet=replace(cfg.minkunet, norm="scene"))
     return replace(cfg, **overrides)
 
 

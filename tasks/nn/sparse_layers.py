@@ -246,10 +246,35 @@ def global_max_pool(x: SparseTensor, batch_size: int | None = None) -> torch.Ten
     return segment_max(x.feats, b, n)
 
 
+def scene_norm(feats: torch.Tensor, batch: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+               eps: float) -> torch.Tensor:
+    """Each scene's voxels (``batch`` (N,) the scene index) normalised by their own per-channel mean
+    and (biased) variance, then ``* weight + bias``: train-mode BatchNorm of one scene, per scene."""
+    if len(feats) == 0:
+        return feats
+    if bool((batch == batch[0]).all()):  # one scene (training's batch_scenes=1, every test)
+        var, mean = torch.var_mean(feats, dim=0, unbiased=False)
+        return (feats - mean) * torch.rsqrt(var + eps) * weight + bias
+    n = int(batch.max()) + 1
+    counts = torch.bincount(batch, minlength=n).clamp_min(1).to(feats.dtype)[:, None]
+    mean = feats.new_zeros((n, feats.shape[1])).index_add(0, batch, feats) / counts
+    centred = feats - mean[batch]
+    var = feats.new_zeros((n, feats.shape[1])).index_add(0, batch, centred * centred) / counts
+    return centred * torch.rsqrt(var[batch] + eps) * weight + bias
+
+
 class SparseBatchNorm(nn.BatchNorm1d):
-    """BatchNorm1d over the features of all active voxels."""
+    """BatchNorm1d over the features of all active voxels. ``per_scene`` (set by the network that
+    owns the layer, ``MinkUNetConfig.norm="scene"``): every scene is normalised by its own voxels'
+    statistics (``scene_norm``) in training and at test alike; the running averages are then
+    neither updated nor used (the parameters and buffers are BatchNorm's, so either kind of
+    checkpoint loads into either kind of layer)."""
+
+    per_scene = False
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+        if self.per_scene:
+            return x.replace(scene_norm(x.feats, x.coords[:, 0], self.weight, self.bias, self.eps))
         return x.replace(super().forward(x.feats))
 
 
