@@ -277,6 +277,15 @@ def weights_version(cfg: DictConfig) -> str:
     return f"{VERSION}.w-{checkpoint_info(cfg).digest}"
 
 
+# The pyramid step's own logic: 2 = the stem convolves only the input channels a view shows
+# (tasks/nn/resnet18_pyramid.py ResNet18.stem_conv: the same features up to float rounding).
+PYRAMID_VERSION = "2"
+
+
+def pyramid_version(cfg: DictConfig) -> str:
+    return f"{weights_version(cfg)}.p{PYRAMID_VERSION}"
+
+
 def score_version(cfg: DictConfig) -> str:
     return f"{VERSION}.{label_fusion.VERSION}.{semantic_metrics.VERSION}"
 

@@ -133,8 +133,24 @@ class ResNet18(nn.Module):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
 
+    def stem_conv(self, x: torch.Tensor) -> torch.Tensor:
+        """``conv1(x)`` over the input channels that are not zero everywhere in ``x``: a one-hot
+        semantic image holds the few classes its views show, and a channel that is all zero adds
+        exactly nothing to the convolution (nor to the weight gradient), so it is left out. On
+        the paper's 5 x 42 x 240 x 320 views the 7x7 stem was half of the pyramid's time
+        (0.48 of 0.92 s on one thread). Equal to ``conv1(x)`` up to float summation order; an
+        input that needs its own gradient (never the views, which are data) takes ``conv1``."""
+        if x.requires_grad:
+            return self.conv1(x)
+        used = torch.nonzero(x.abs().amax(dim=(0, 2, 3)) > 0).flatten()
+        if len(used) == 0 or 2 * len(used) > x.shape[1]:  # dense input (palette, RGB): as it is
+            return self.conv1(x)
+        c = self.conv1
+        return F.conv2d(x.index_select(1, used), c.weight.index_select(1, used), c.bias, c.stride,
+                        c.padding, c.dilation, c.groups)
+
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.maxpool(self.relu(self.bn1(self.stem_conv(x))))
         feats = []
         for i in range(1, 5):
             x = getattr(self, f"layer{i}")(x)

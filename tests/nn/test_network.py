@@ -306,6 +306,22 @@ def test_pyramid_levels_and_channels():
     assert paper.pyramid.image_size == (240, 320) and paper.voxel_size == 0.05
 
 
+def test_the_stem_skips_the_classes_no_view_shows_and_computes_the_same():
+    torch.manual_seed(0)
+    net = ResNet18(42, 8)
+    labels = torch.randint(0, 6, (2, 32, 40)) * 5  # 6 of the 41 classes
+    x = encode_semantic_image(labels, torch.full((2, 32, 40), 0.7))
+    y = net.stem_conv(x)
+    assert torch.allclose(y, net.conv1(x), atol=1e-5)
+    y.square().sum().backward()
+    grad = net.conv1.weight.grad.clone()
+    net.zero_grad()
+    net.conv1(x).square().sum().backward()
+    assert torch.allclose(grad, net.conv1.weight.grad, atol=1e-4)  # zero on the classes not shown
+    dense = torch.rand(2, 42, 32, 40)  # no zero channel: the convolution as it is
+    assert torch.equal(net.stem_conv(dense), net.conv1(dense))
+
+
 def test_encode_semantic_image():
     labels = torch.tensor([[0, 5], [40, 99]])
     probs = torch.tensor([[0.0, 0.5], [0.9, 0.7]])
