@@ -137,8 +137,8 @@ class ResNet18(nn.Module):
         """``conv1(x)`` over the input channels that are not zero everywhere in ``x``: a one-hot
         semantic image holds the few classes its views show, and a channel that is all zero adds
         exactly nothing to the convolution (nor to the weight gradient), so it is left out. On
-        the paper's 5 x 42 x 240 x 320 views the 7x7 stem was half of the pyramid's time
-        (0.48 of 0.92 s on one thread). Equal to ``conv1(x)`` up to float summation order; an
+        the paper's 5 x 42 x 240 x 320 views it took the pyramid from 0.94 to 0.61 s of the
+        forward (``benchmarks/network_profile.py``, one thread). Equal to ``conv1(x)`` up to float summation order; an
         input that needs its own gradient (never the views, which are data) takes ``conv1``."""
         if x.requires_grad:
             return self.conv1(x)
