@@ -124,17 +124,18 @@ class BasicBlock(nn.Module):
                  bn_momentum: float = 0.1) -> None:
         super().__init__()
         self.conv1 = SubMConv3d(inplanes, planes, 3)
-        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum, inplace=True)
         self.conv2 = SubMConv3d(planes, planes, 3)
-        self.norm2 = SparseBatchNorm(planes, momentum=bn_momentum)
-        self.relu = SparseReLU()
+        self.norm2 = SparseBatchNorm(planes, momentum=bn_momentum, inplace=True)
+        self.relu = SparseReLU(inplace=True)
         self.downsample = downsample
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         out = self.relu(self.norm1(self.conv1(x)))
         out = self.norm2(self.conv2(out))
         residual = x if self.downsample is None else self.downsample(x)
-        return self.relu(out + residual)
+        # in place into the norm's fresh output (autograd allows it: BatchNorm keeps its input)
+        return self.relu(out.replace(out.feats.add_(residual.feats)))
 
 
 def make_layer(inplanes: int, planes: int, blocks: int, bn_momentum: float = 0.1) -> nn.Sequential:
@@ -143,7 +144,7 @@ def make_layer(inplanes: int, planes: int, blocks: int, bn_momentum: float = 0.1
     downsample = None
     if inplanes != planes:
         downsample = nn.Sequential(SubMConv3d(inplanes, planes, 1),
-                                   SparseBatchNorm(planes, momentum=bn_momentum))
+                                   SparseBatchNorm(planes, momentum=bn_momentum, inplace=True))
     mods = [BasicBlock(inplanes, planes, downsample, bn_momentum)]
     mods += [BasicBlock(planes, planes, None, bn_momentum) for _ in range(1, blocks)]
     return nn.Sequential(*mods)
@@ -159,10 +160,11 @@ class MinkUNet(nn.Module):
         self.config = cfg
         p, n, e, m = cfg.planes, cfg.layers, cfg.extra_channels, cfg.bn_momentum
         into = cfg.extra_into_encoder
-        self.relu = SparseReLU()
+        # in place: every norm and ReLU here reads a fresh convolution output, norm output or sum
+        self.relu = SparseReLU(inplace=True)
         self.conv0p1s1 = SubMConv3d(cfg.in_channels + int(cfg.constant_input), cfg.init_dim,
                                     cfg.stem_kernel)
-        self.bn0 = SparseBatchNorm(cfg.init_dim, momentum=m)
+        self.bn0 = SparseBatchNorm(cfg.init_dim, momentum=m, inplace=True)
         # width of each encoder level's output as the decoder (skip) sees it
         enc = [cfg.init_dim, p[0], p[1], p[2], p[3]]
         skip = [c + x for c, x in zip(enc, e)]
@@ -170,13 +172,13 @@ class MinkUNet(nn.Module):
         for i in range(1, 5):
             s = 2 ** (i - 1)
             setattr(self, f"conv{i}p{s}s2", SparseConv3d(down_in[i - 1], down_in[i - 1], 2, 2))
-            setattr(self, f"bn{i}", SparseBatchNorm(down_in[i - 1], momentum=m))
+            setattr(self, f"bn{i}", SparseBatchNorm(down_in[i - 1], momentum=m, inplace=True))
             setattr(self, f"block{i}", make_layer(down_in[i - 1], p[i - 1], n[i - 1], m))
         up_in = skip[4]
         for j, i in enumerate(range(4, 8)):  # decoder stages 5..8, from stride 16 down to 1
             s = 2 ** (4 - j)
             setattr(self, f"convtr{i}p{s}s2", SparseConvTranspose3d(up_in, p[i], 2, 2))
-            setattr(self, f"bntr{i}", SparseBatchNorm(p[i], momentum=m))
+            setattr(self, f"bntr{i}", SparseBatchNorm(p[i], momentum=m, inplace=True))
             setattr(self, f"block{i + 1}", make_layer(p[i] + skip[3 - j], p[i], n[i], m))
             up_in = p[i]
         self.final = SubMConv3d(p[7] + cfg.head_extra_channels, cfg.num_classes, 1, bias=True)

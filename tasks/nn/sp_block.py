@@ -99,7 +99,8 @@ class SPBlock(nn.Module):
             mods = []
             for j in range(cfg.dot_layers):
                 mods += [SubMConv3d(c_in if j == 0 else c_out, c_out, cfg.dot_kernel),
-                         SparseBatchNorm(c_out, momentum=cfg.bn_momentum), SparseReLU()]
+                         SparseBatchNorm(c_out, momentum=cfg.bn_momentum, inplace=True),
+                         SparseReLU(inplace=True)]  # in place: each reads a fresh output
             self.dot.append(nn.Sequential(*mods))
 
     def feature_intrinsics(self, K: torch.Tensor, image_hw, feature_hw, stride: int

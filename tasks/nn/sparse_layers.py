@@ -8,7 +8,8 @@ is ``kernel_to_conv3d_weight(kernel)`` for ``torch.nn.functional.conv3d`` on a g
 ``[x, y, z]`` (and ``kernel_to_conv_transpose3d_weight`` for ``conv_transpose3d``).
 
 Each convolution is gather-GEMM-scatter per non-empty kernel offset
-(``index_select -> mm -> index_add_``, into two buffers reused by every offset), the submanifold
+(``index_select -> mm -> index_add_``, into two buffers reused by every offset; on CPU the gather
+and the scatter are ``tasks.nn.row_kernels``' compiled loops, bit for bit the same), the submanifold
 centre offset as one plain matmul; the
 backward pass is the same loop with the map read backwards (input gradient) and one
 ``gathered_in.T @ gathered_grad`` per offset (weight gradient), so nothing per offset is kept
@@ -27,6 +28,7 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from tasks.nn.kernel_map import KernelMap, decode_keys, encode_keys
+from tasks.nn.row_kernels import gather_rows, scatter_add_rows
 from tasks.nn.sparse_tensor import SparseTensor
 
 
@@ -47,8 +49,8 @@ def _gather_gemm_scatter(feats: torch.Tensor, weight: torch.Tensor, in_idx: torc
     for k, a, b in km.splits:
         if k == ident:
             continue
-        g = torch.index_select(feats, 0, in_idx[a:b], out=gathered[:b - a])
-        out.index_add_(0, out_idx[a:b], torch.mm(g, weight[k], out=product[:b - a]))
+        g = gather_rows(feats, in_idx[a:b], out=gathered[:b - a])
+        scatter_add_rows(out, out_idx[a:b], torch.mm(g, weight[k], out=product[:b - a]))
     return out
 
 
@@ -88,8 +90,8 @@ class _SparseConvFunction(torch.autograd.Function):
                 if k == km.identity_k:
                     grad_weight[k] = feats.t() @ grad_out
                 else:
-                    gin = feats.index_select(0, km.in_idx[a:b])
-                    grad_weight[k] = gin.t() @ grad_out.index_select(0, km.out_idx[a:b])
+                    gin = gather_rows(feats, km.in_idx[a:b])
+                    grad_weight[k] = gin.t() @ gather_rows(grad_out, km.out_idx[a:b])
         if grad_feats is not None:
             grad_feats = grad_feats.to(ctx.dtypes[0])
         if grad_weight is not None:
@@ -272,13 +274,35 @@ class SparseBatchNorm(nn.BatchNorm1d):
 
     per_scene = False
 
+    def __init__(self, num_features: int, *args, inplace: bool = False, **kwargs) -> None:
+        super().__init__(num_features, *args, **kwargs)
+        # ``inplace``: where the input is a fresh tensor nobody else reads (a convolution's
+        # output), eval without autograd normalises it in place: bit for bit the same values,
+        # without a new buffer (half the time of a 100k-voxel layer: no allocation, no page faults)
+        self.inplace = inplace
+
+    def _in_place(self, feats: torch.Tensor) -> bool:
+        return (self.inplace and not self.training and not torch.is_grad_enabled()
+                and self.running_mean is not None and feats.device.type == "cpu"
+                and feats.dtype == self.weight.dtype == self.running_mean.dtype
+                and feats.dim() == 2 and feats.is_contiguous())
+
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
         if self.per_scene:
             return x.replace(scene_norm(x.feats, x.coords[:, 0], self.weight, self.bias, self.eps))
+        if self._in_place(x.feats):
+            f, none = x.feats, x.feats.new_empty(0)
+            torch.ops.aten.native_batch_norm.out(f, self.weight, self.bias, self.running_mean,
+                                                 self.running_var, False, 0.0, self.eps,
+                                                 out=f, save_mean=none, save_invstd=none.clone())
+            return x.replace(f)
         return x.replace(super().forward(x.feats))
 
 
 class SparseReLU(nn.ReLU):
+    """``inplace=True`` where the input is a fresh tensor nobody else reads (a norm's output, a
+    sum): as ``nn.ReLU(inplace=True)``, which autograd allows after BatchNorm and additions."""
+
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
         return x.replace(super().forward(x.feats))
 

@@ -94,6 +94,23 @@ def test_deterministic_on_cpu(scene):
     assert torch.equal(outs[0][1], outs[1][1])
 
 
+def test_eval_norms_and_relus_in_place_give_the_same_bits(scene):
+    """At test (eval, no autograd) the 3D branch's norms and ReLUs overwrite the fresh tensors
+    they read; the logits are those of the out-of-place layers, bit for bit."""
+    from tasks.nn.sparse import SparseBatchNorm, SparseReLU
+    net = tiny_net(seed=4).train()
+    net(fresh(scene.voxels), scene.views)  # running statistics away from 0 / 1
+    net.eval()
+    with torch.no_grad():
+        fast = net(fresh(scene.voxels), scene.views).feats
+        layers = [m for m in net.modules() if isinstance(m, (SparseBatchNorm, SparseReLU))]
+        assert all(m.inplace for m in layers)
+        for m in layers:
+            m.inplace = False
+        slow = net(fresh(scene.voxels), scene.views).feats
+    assert torch.equal(fast, slow)
+
+
 def test_without_views_the_2d_features_are_zero(scene):
     net = tiny_net().eval()
     extra = net.sp_block(fresh(scene.voxels), None)
