@@ -111,6 +111,7 @@ def build_case(config: str, voxel: float, views: int, three_d: bool, grad: bool)
         with torch.set_grad_enabled(grad):
             return net(x, v).feats
 
+    forward.net = net  # for benchmarks that switch the network's layers (forward_ab.py)
     return forward, scene
 
 

@@ -40,7 +40,8 @@ class CheckpointError(ValueError):
 # Fields added after checkpoints were first written, with the default that reproduces the older
 # behaviour: left out at that default, so older files' config digests (cache keys) and training
 # identities (resume) stay as they were.
-_LATER_FIELDS = {"sp_block": {"fine_sampling": "centre"}, "minkunet": {"constant_input": False, "norm": "batch"}}
+_LATER_FIELDS = {"sp_block": {"fine_sampling": "centre"}, "minkunet": {"constant_input": False, "norm": "batch",
+                                                                         "height_input": 0.0}}
 
 
 def config_to_dict(config: NetworkConfig) -> dict[str, Any]:

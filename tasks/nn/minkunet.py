@@ -56,7 +56,12 @@ class MinkUNetConfig:
     statistics, in training and at test: ``sparse_layers.scene_norm``). Trained one scene per
     iteration, BatchNorm normalises each scene by its own statistics in training but by one
     average at test, and the 3D branch alone lost 0.07 val mIoU to that
-    (``benchmarks/batchnorm_check.py``)."""
+    (``benchmarks/batchnorm_check.py``). ``height_input`` (beyond MinkowskiEngine, 0: off): the
+    voxel size in metres; a channel of each voxel's height above its scene's floor, in metres,
+    is appended before the stem (the floor: the 1st percentile of the scene's voxel z, as
+    VoteNet's height feature; the world is z up, as the rotation augmentation assumes). Colour
+    tells a class only where the rooms colour it alike; height tells a table top from a floor
+    and a picture from a skirting without any view."""
 
     in_channels: int = 3
     num_classes: int = 20
@@ -70,6 +75,7 @@ class MinkUNetConfig:
     head_extra_channels: int = 0
     constant_input: bool = False
     norm: str = "batch"
+    height_input: float = 0.0
 
     def __post_init__(self) -> None:
         if self.norm not in NORMS:
@@ -112,6 +118,20 @@ def minkunet_config(name: str, **overrides) -> MinkUNetConfig:
     except KeyError:
         raise KeyError(f"unknown MinkUNet preset {name!r}; have {sorted(MINKUNET_PRESETS)}")
     return replace(cfg, **overrides)
+
+
+def height_above_floor(coords: torch.Tensor, voxel_size: float, floor_quantile: float = 0.01
+                       ) -> torch.Tensor:
+    """(N,) height in metres of each voxel (``coords`` (N, 4): batch, x, y, z at stride 1) above
+    its scene's floor, the ``floor_quantile`` of the scene's voxel z (robust to a few stray voxels
+    below the floor)."""
+    z = coords[:, 3].to(torch.float64)
+    batch = coords[:, 0]
+    out = torch.empty_like(z)
+    for b in torch.unique(batch).tolist():
+        rows = batch == b
+        out[rows] = z[rows] - torch.quantile(z[rows], floor_quantile)
+    return (out * voxel_size).to(torch.float32)
 
 
 class BasicBlock(nn.Module):
@@ -162,8 +182,8 @@ class MinkUNet(nn.Module):
         into = cfg.extra_into_encoder
         # in place: every norm and ReLU here reads a fresh convolution output, norm output or sum
         self.relu = SparseReLU(inplace=True)
-        self.conv0p1s1 = SubMConv3d(cfg.in_channels + int(cfg.constant_input), cfg.init_dim,
-                                    cfg.stem_kernel)
+        self.conv0p1s1 = SubMConv3d(cfg.in_channels + int(cfg.constant_input)
+                                    + int(cfg.height_input > 0), cfg.init_dim, cfg.stem_kernel)
         self.bn0 = SparseBatchNorm(cfg.init_dim, momentum=m, inplace=True)
         # width of each encoder level's output as the decoder (skip) sees it
         enc = [cfg.init_dim, p[0], p[1], p[2], p[3]]
@@ -218,6 +238,9 @@ class MinkUNet(nn.Module):
             raise ValueError(f"MinkUNet input must be at tensor stride 1, got {x.stride}")
         if self.config.constant_input:
             x = x.replace(torch.cat([x.feats, x.feats.new_ones((len(x), 1))], dim=1))
+        if self.config.height_input > 0:
+            x = x.replace(torch.cat([x.feats, height_above_floor(x.coords, self.config.height_input)
+                                     .to(x.feats.dtype)[:, None]], dim=1))
         out = self.relu(self.bn0(self.conv0p1s1(x)))
         levels = [self._fuse(0, out, extra)]
         for i in range(1, 5):

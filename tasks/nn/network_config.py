@@ -12,6 +12,9 @@
   beyond the paper); ``small-fine-pts`` reads the views at the mesh vertices there;
 * ``small-const``, ``small-fine-pts-const``: the same with ``MinkUNetConfig.constant_input`` (a
   channel of ones beside the colour, so the 3D branch can learn from geometry);
+  ``small-fine-pts-h``: ``small-fine-pts`` with ``MinkUNetConfig.height_input`` (each voxel's
+  height above the floor beside its colour); ``small-fine-pts-wide``: ``small-fine-pts`` with
+  ``mid``'s wider 3D branch;
 * a ``-3d`` suffix (``paper-3d``, ...) gives the same network's 3D branch alone (MinkUNet, no
   SP-Block), the ablation baseline.
 
@@ -161,11 +164,11 @@ class NetworkConfig:
 def _preset(name: str, unet: str, width: int, pyr: tuple, dot: tuple, voxel: float,
             image: tuple, in_channels: int = 3, num_classes: int = 20,
             fine_route: str = "none", fine_init: float = 0.0, fine_sampling: str = "centre",
-            constant_input: bool = False) -> NetworkConfig:
+            constant_input: bool = False, height_input: float = 0.0) -> NetworkConfig:
     return NetworkConfig(
         name=name,
         minkunet=minkunet_config(unet, in_channels=in_channels, num_classes=num_classes,
-                                 constant_input=constant_input),
+                                 constant_input=constant_input, height_input=height_input),
         sp_block=SPBlockConfig(pyramid=PyramidConfig(in_channels=semantic_channels("onehot"),
                                                      base_width=width, channels=pyr,
                                                      image_size=image),
@@ -174,10 +177,10 @@ def _preset(name: str, unet: str, width: int, pyr: tuple, dot: tuple, voxel: flo
 
 
 def _small_fine(name: str, route: str, init: float, sampling: str = "centre",
-                constant_input: bool = False) -> NetworkConfig:
+                constant_input: bool = False, height_input: float = 0.0) -> NetworkConfig:
     return _preset(name, "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.05, (120, 160),
                    fine_route=route, fine_init=init, fine_sampling=sampling,
-                   constant_input=constant_input)
+                   constant_input=constant_input, height_input=height_input)
 
 
 NETWORK_PRESETS: dict[str, NetworkConfig] = {
@@ -201,6 +204,13 @@ NETWORK_PRESETS: dict[str, NetworkConfig] = {
     "small-const": _preset("small-const", "tiny", 8, (32, 24, 16, 16), (24, 16, 16, 12), 0.05,
                            (120, 160), constant_input=True),
     "small-fine-pts-const": _small_fine("small-fine-pts-const", "head", 4.0, "points", True),
+    # small-fine-pts with each voxel's height above the floor beside its colour
+    # (MinkUNetConfig.height_input, the 5 cm voxel size)
+    "small-fine-pts-h": _small_fine("small-fine-pts-h", "head", 4.0, "points", height_input=0.05),
+    # small-fine-pts with mid's 3D branch (MinkUNet widths 16-128 instead of 8-32)
+    "small-fine-pts-wide": _preset("small-fine-pts-wide", "mid", 8, (32, 24, 16, 16),
+                                   (24, 16, 16, 12), 0.05, (120, 160), fine_route="head",
+                                   fine_init=4.0, fine_sampling="points"),
 }
 
 

@@ -8,7 +8,7 @@ is ``kernel_to_conv3d_weight(kernel)`` for ``torch.nn.functional.conv3d`` on a g
 ``[x, y, z]`` (and ``kernel_to_conv_transpose3d_weight`` for ``conv_transpose3d``).
 
 Each convolution is gather-GEMM-scatter per non-empty kernel offset
-(``index_select -> mm -> index_add_``, into two buffers reused by every offset; on CPU the gather
+(``index_select -> mm -> index_add_``, into two scratch matrices of a per-thread workspace; on CPU the gather
 and the scatter are ``tasks.nn.row_kernels``' compiled loops, bit for bit the same), the submanifold
 centre offset as one plain matmul; the
 backward pass is the same loop with the map read backwards (input gradient) and one
@@ -22,6 +22,7 @@ not supported.
 from __future__ import annotations
 
 import math
+import threading
 
 import torch
 from torch import nn
@@ -32,20 +33,40 @@ from tasks.nn.row_kernels import gather_rows, scatter_add_rows
 from tasks.nn.sparse_tensor import SparseTensor
 
 
+_WORKSPACE = threading.local()
+
+
+def _workspace(like: torch.Tensor, rows: int, c_in: int, c_out: int):
+    """Two scratch matrices (rows, c_in) and (rows, c_out) of ``like``'s dtype and device, cut
+    from one buffer per thread that only grows: a convolution's gathers and products never leave
+    it, and a fresh buffer of tens of MB per convolution is fresh memory from the kernel every
+    time (glibc maps blocks over 32 MB anew on each allocation), whose page faults cost more
+    than the copies into it."""
+    key = (like.dtype, like.device)
+    cache = getattr(_WORKSPACE, "buffers", None)
+    if cache is None:
+        cache = _WORKSPACE.buffers = {}
+    need = rows * (c_in + c_out)
+    buf = cache.get(key)
+    if buf is None or buf.numel() < need:
+        buf = cache[key] = like.new_empty(max(need, 1))
+    return buf[:rows * c_in].view(rows, c_in), buf[rows * c_in:need].view(rows, c_out)
+
+
 def _gather_gemm_scatter(feats: torch.Tensor, weight: torch.Tensor, in_idx: torch.Tensor,
                          out_idx: torch.Tensor, km: KernelMap, n_out: int) -> torch.Tensor:
     """out[out_idx] += feats[in_idx] @ weight[k], offset by offset; weight (K, C_in, C_out).
 
-    The gathered rows and their products go to two buffers sized for the largest offset, made
-    once per call: a fresh multi-MB tensor per offset costs page faults and zeroing."""
+    The gathered rows and their products go to two scratch matrices sized for the largest
+    offset, cut from the thread's workspace (``_workspace``): a fresh multi-MB tensor per offset
+    or per call costs page faults."""
     ident = km.identity_k
     if ident is not None:
         out = feats @ weight[ident]
     else:
         out = feats.new_zeros((n_out, weight.shape[2]))
     largest = max((b - a for k, a, b in km.splits if k != ident), default=0)
-    gathered = feats.new_empty((largest, feats.shape[1]))
-    product = feats.new_empty((largest, weight.shape[2]))
+    gathered, product = _workspace(feats, largest, feats.shape[1], weight.shape[2])
     for k, a, b in km.splits:
         if k == ident:
             continue

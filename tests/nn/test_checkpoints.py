@@ -17,7 +17,7 @@ def tiny(name="tiny", seed=0) -> SemanticReconNet:
 
 
 @pytest.mark.parametrize("name", ["tiny", "tiny-3d", "paper", "small-fine", "small-const-3d",
-                                  "small-fine-pts-const"])
+                                  "small-fine-pts-const", "small-fine-pts-h-3d"])
 def test_config_round_trips_through_plain_dicts(name):
     cfg = network_config(name)
     assert config_from_dict(config_to_dict(cfg)) == cfg
@@ -29,6 +29,16 @@ def test_const_presets_add_the_constant_channel_and_keep_it_in_the_file(tmp_path
     assert config_to_dict(cfg)["minkunet"]["constant_input"] is True  # not dropped as a later default
     torch.manual_seed(0)
     loaded, meta = load_model(save_checkpoint(tmp_path / "c.pt", SemanticReconNet(cfg)))
+    assert meta["config"] == cfg and loaded.unet.conv0p1s1.kernel.shape[1] == 4
+
+
+def test_the_height_preset_adds_a_height_channel_and_older_configs_keep_their_dicts(tmp_path):
+    cfg = network_config("small-fine-pts-h-3d")
+    assert cfg.minkunet.height_input == 0.05
+    assert config_to_dict(cfg)["minkunet"]["height_input"] == 0.05
+    assert "height_input" not in config_to_dict(network_config("small-fine-pts"))["minkunet"]
+    torch.manual_seed(0)
+    loaded, meta = load_model(save_checkpoint(tmp_path / "h.pt", SemanticReconNet(cfg)))
     assert meta["config"] == cfg and loaded.unet.conv0p1s1.kernel.shape[1] == 4
 
 

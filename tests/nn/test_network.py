@@ -94,6 +94,17 @@ def test_deterministic_on_cpu(scene):
     assert torch.equal(outs[0][1], outs[1][1])
 
 
+def test_the_height_channel_is_metres_above_each_scenes_floor():
+    from tasks.nn.minkunet import height_above_floor
+    z = torch.arange(-1, 101)  # one stray voxel under a floor at z = 0, then 100 voxels up
+    coords = torch.stack([torch.zeros_like(z), z * 0, z * 0, z], 1)
+    lifted = coords.clone()
+    lifted[:, 0], lifted[:, 3] = 1, z + 40  # a second scene of the batch, 2 m higher
+    h = height_above_floor(torch.cat([coords, lifted]), 0.05)
+    assert torch.allclose(h[:102], h[102:])  # each scene from its own floor
+    assert abs(float(h[1])) < 0.01 and abs(float(h[101]) - 5.0) < 0.01  # the 1st percentile, in m
+
+
 def test_eval_norms_and_relus_in_place_give_the_same_bits(scene):
     """At test (eval, no autograd) the 3D branch's norms and ReLUs overwrite the fresh tensors
     they read; the logits are those of the out-of-place layers, bit for bit."""

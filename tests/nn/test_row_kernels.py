@@ -68,3 +68,26 @@ def test_a_convolution_forward_and_backward_match_torchs_ops(monkeypatch):
     reference = run()
     for a, b in zip(compiled, reference):
         assert torch.equal(a, b)
+
+
+def test_convolutions_on_two_threads_use_their_own_workspaces():
+    """The gather / product scratch is per thread: a batch of scenes on threads gets the
+    results one thread alone gets."""
+    from concurrent.futures import ThreadPoolExecutor
+    g = torch.Generator().manual_seed(3)
+    conv = sparse_layers.SubMConv3d(8, 8, 3)
+    scenes = []
+    for n in (300, 900, 600, 1200):
+        coords = torch.unique(torch.randint(0, 14, (n, 3), generator=g), dim=0)
+        coords = torch.cat([torch.zeros(len(coords), 1, dtype=torch.long), coords], 1)
+        scenes.append((torch.randn(len(coords), 8, generator=g), coords))
+
+    def run(scene):
+        with torch.no_grad():
+            return conv(SparseTensor(scene[0], scene[1])).feats
+
+    alone = [run(s) for s in scenes]
+    with ThreadPoolExecutor(2) as pool:
+        threaded = list(pool.map(run, scenes * 3))
+    for i, out in enumerate(threaded):
+        assert torch.equal(out, alone[i % len(scenes)])
