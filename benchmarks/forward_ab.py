@@ -103,6 +103,8 @@ def main() -> None:
             rows[name].append((cpu, faults, cpu / floor))
     print(f"{args.config}, voxel {args.voxel} m, {len(scene.voxels)} voxels, "
           f"{0 if three_d else args.views} views, 1 thread, {args.rounds} alternating rounds")
+    held = sum(b.numel() * b.element_size() for b in sparse_layers._WORKSPACE.buffers.values())
+    print(f"the workspace this thread holds after the forwards: {held / 2 ** 20:.1f} MiB")
     print("\n| variant | forward CPU (s), median | min-max | minor page faults / forward | "
           "forward / floor, median |\n|---|---|---|---|---|")
     for name, r in rows.items():

@@ -16,9 +16,9 @@ convolution and kernel offset, the pair count and channel sizes logged during th
 as ``torch.matmul`` on pre-made inputs; timed right after each timed forward), and "forward /
 floor" the median of cpu / floor over those pairs: what the gathers, scatters, kernel maps, the
 2D pyramid, the projection and the feature-wise layers add on top of the arithmetic;
-"peak" is the highest RSS seen during the first timed forward (sampled every 2 ms from
-/proc/self/statm) and "+fwd" that peak minus the RSS just before it, after ``malloc_trim`` has
-returned the warm-up's freed memory (tracemalloc does not see torch's allocator). A case
+"peak" is the highest RSS seen during one more forward after the timed ones (sampled every 2 ms
+from /proc/self/statm) and "+fwd" that peak minus the RSS just before it, after ``malloc_trim`` has
+returned the freed memory (tracemalloc does not see torch's allocator). A case
 predicted (from the same config's 5 cm case, x4 voxels) to need more than --budget seconds or
 more than the available memory is skipped with the reason printed, as is one that runs past
 2 x --budget. Default 1 thread: on shared cores a second intra-op thread's barrier waits can
@@ -128,23 +128,23 @@ def run_case(config: str, voxel: float, views: int, three_d: bool, grad: bool,
     with record_convs() as records:  # the warm-up logs the GEMMs' shapes
         forward()
     warm = time.perf_counter() - t0
-    gc.collect()
-    libc.malloc_trim(0)  # hand the warm-up's freed memory back, so RSS before = baseline
-    with PeakRSS() as mem:
+    repeats = repeats if warm * 2 * repeats < budget else 1
+    times, cpu, floors = [], [], []
+    for _ in range(repeats):  # forward and floor interleaved: both see the same load
         t0, c0 = time.perf_counter(), time.process_time()
         out = forward()
-        times, cpu = [time.perf_counter() - t0], [time.process_time() - c0]
-    assert torch.isfinite(out).all()
-    del out
-    repeats = repeats if warm * 2 * repeats < budget else 1
-    floors = []
-    for i in range(repeats):  # forward and floor interleaved: both see the same load
-        if i:
-            t0, c0 = time.perf_counter(), time.process_time()
-            forward()
-            times.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        assert torch.isfinite(out).all()
+        del out
         floors.append(floor_seconds(records))
+    # memory last, in a forward of its own: handing the freed memory back (malloc_trim) and the
+    # sampler thread must not touch the timed forwards (after a trim every later forward paid
+    # its page faults again: paper 5.46 s timed with it, RESULTS "Network forward pass")
+    gc.collect()
+    libc.malloc_trim(0)  # hand the freed memory back, so RSS before = baseline
+    with PeakRSS() as mem:
+        forward()
     return dict(voxels=len(scene.voxels), time=statistics.median(times),
                 cpu=statistics.median(cpu), floor=statistics.median(floors),
                 ratio=statistics.median(c / f for c, f in zip(cpu, floors)), runs=len(times),

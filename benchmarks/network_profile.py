@@ -5,7 +5,9 @@ thread by default). Phases are ``record_function`` ranges put around the model's
 the run (nothing in ``tasks`` changes): ``SPBlock.feature_pyramid`` (2D pyramid, ResNet-18),
 ``SPBlock.project`` (projection: B_k masks and feature sampling), ``SPBlock.fuse`` (DoT + max over
 views), ``CoordinateManager.kernel_map`` / ``downsample`` (kernel maps and coarse coordinate sets)
-and ``sparse_layers.sparse_conv`` (every 3D convolution with a kernel map). Each op's self time
+and ``sparse_layers.sparse_conv`` (every 3D convolution with a kernel map), and ``gather_rows`` /
+``scatter_add_rows`` (``tasks.nn.row_kernels``: their compiled loops are no torch op, so their
+ranges' own time is counted as gather and scatter). Each op's self time
 goes to its innermost range; inside a convolution ``aten::index_select`` is the gather, the
 matmuls (``aten::mm``, ``addmm``, ``matmul``) the GEMM, ``aten::index_add_`` (with the
 ``scatter_add_`` it calls), the CSR ``addmm_`` that replaces it on CPU and the output buffer's
@@ -52,7 +54,9 @@ CONV_OPS = {"aten::index_select": "gather", "aten::mm": "GEMM", "aten::addmm": "
             "aten::zeros": "scatter", "aten::new_zeros": "scatter", "aten::zero_": "scatter",
             "aten::fill_": "scatter"}
 RANGES = {"pyramid": "2D pyramid", "projection": "projection", "dot": "DoT (max over views, rest)",
-          "kernel_map": "kernel map"}
+          "kernel_map": "kernel map", "gather": "gather", "scatter": "scatter"}
+# ranges whose own (self) time is work: the compiled row loops run outside torch's ops
+SELF_TIMED = {"gather", "scatter"}
 
 
 @contextmanager
@@ -82,16 +86,19 @@ def profile_targets():
     return [(SPBlock, "feature_pyramid", "pyramid"), (SPBlock, "project", "projection"),
             (SPBlock, "fuse", "dot"), (CoordinateManager, "kernel_map", "kernel_map"),
             (CoordinateManager, "downsample", "kernel_map"),
-            (sparse_layers, "sparse_conv", "sparse_conv")]
+            (sparse_layers, "sparse_conv", "sparse_conv"),
+            (sparse_layers, "gather_rows", "gather"), (sparse_layers, "scatter_add_rows", "scatter")]
 
 
 def phase_table(events, wall_us: float) -> dict:
     """{phase: (total s, of which inside SPBlock.fuse s)} from a profiler's events."""
     total, in_dot = defaultdict(float), defaultdict(float)
     for ev in events:
-        if ev.name.startswith(LABEL):
+        if ev.name.startswith(LABEL) and ev.name[len(LABEL):] not in SELF_TIMED:
             continue
         scope, dot, parent = None, False, ev.cpu_parent
+        if ev.name.startswith(LABEL):  # a compiled loop's own time (its torch ops come below)
+            scope = ev.name[len(LABEL):]
         conv_op = CONV_OPS.get(ev.name)  # the outermost gather/GEMM/scatter op above it
         while parent is not None:
             if parent.name.startswith(LABEL):
