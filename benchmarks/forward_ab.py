@@ -32,7 +32,7 @@ for p in (ROOT, ROOT / "benchmarks"):
 
 from gemm_floor import floor_seconds, record_convs  # noqa: E402
 from network_forward import build_case  # noqa: E402
-from tasks.nn import minkunet, sparse_layers  # noqa: E402
+from tasks.nn import minkunet, row_kernels, sparse_layers  # noqa: E402
 
 
 def _old_block_forward(self, x):
@@ -45,14 +45,14 @@ def _old_block_forward(self, x):
 @contextmanager
 def torch_ops(net):
     """The convolutions, norms, ReLUs and sums as before the compiled / in-place paths."""
-    saved = (sparse_layers.gather_rows, sparse_layers.scatter_add_rows, sparse_layers._workspace,
+    saved = (sparse_layers.gather_rows, sparse_layers.scatter_add_rows, sparse_layers.workspace,
              minkunet.BasicBlock.forward)
     layers = [m for m in net.modules()
               if isinstance(m, (sparse_layers.SparseBatchNorm, sparse_layers.SparseReLU))]
     flags = [m.inplace for m in layers]
     sparse_layers.gather_rows = lambda s, i, out=None: torch.index_select(s, 0, i, out=out)
     sparse_layers.scatter_add_rows = lambda o, i, s: o.index_add_(0, i, s)
-    sparse_layers._workspace = lambda like, n, ci, co: (like.new_empty((n, ci)),
+    sparse_layers.workspace = lambda like, n, ci, co: (like.new_empty((n, ci)),
                                                         like.new_empty((n, co)))
     minkunet.BasicBlock.forward = _old_block_forward
     for m in layers:
@@ -60,7 +60,7 @@ def torch_ops(net):
     try:
         yield
     finally:
-        (sparse_layers.gather_rows, sparse_layers.scatter_add_rows, sparse_layers._workspace,
+        (sparse_layers.gather_rows, sparse_layers.scatter_add_rows, sparse_layers.workspace,
          minkunet.BasicBlock.forward) = saved
         for m, f in zip(layers, flags):
             m.inplace = f
@@ -103,7 +103,7 @@ def main() -> None:
             rows[name].append((cpu, faults, cpu / floor))
     print(f"{args.config}, voxel {args.voxel} m, {len(scene.voxels)} voxels, "
           f"{0 if three_d else args.views} views, 1 thread, {args.rounds} alternating rounds")
-    held = sum(b.numel() * b.element_size() for b in sparse_layers._WORKSPACE.buffers.values())
+    held = sum(b.numel() * b.element_size() for b in row_kernels._WORKSPACE.buffers.values())
     print(f"the workspace this thread holds after the forwards: {held / 2 ** 20:.1f} MiB")
     print("\n| variant | forward CPU (s), median | min-max | minor page faults / forward | "
           "forward / floor, median |\n|---|---|---|---|---|")

@@ -1,5 +1,6 @@
 """Compiled row gather and row scatter-add of the sparse convolutions on CPU (numba, ``nogil``,
-``cache=True``; where the cache lives: ``tasks/__init__.py``).
+``cache=True``; where the cache lives: ``tasks/__init__.py``), and the per-thread workspace their
+rows are gathered into.
 
 ``torch.index_add_`` on CPU expands the row index over the channels and runs ``scatter_add_``,
 one index read per element, and ``index_select`` copies row by row through its generic path:
@@ -14,6 +15,8 @@ launch numba's parallel layers concurrently.
 """
 
 from __future__ import annotations
+
+import threading
 
 import torch
 from numba import njit
@@ -76,4 +79,26 @@ def scatter_add_rows(out: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) ->
     return out.index_add_(0, idx, src)
 
 
-__all__ = ["gather_rows", "scatter_add_rows"]
+_WORKSPACE = threading.local()
+
+
+def workspace(like: torch.Tensor, rows: int, c_in: int, c_out: int):
+    """Two scratch matrices (rows, c_in) and (rows, c_out) of ``like``'s dtype and device, cut
+    from one buffer per thread that only grows: a convolution's gathers and products never leave
+    it, and a fresh buffer of tens of MB per convolution is fresh memory from the kernel every
+    time (glibc maps blocks over 32 MB anew on each allocation): with the in-place layers it
+    cut the ``paper`` forward's minor page faults by 57-78 % (``benchmarks/forward_ab.py``)."""
+    key = (like.dtype, like.device)
+    cache = getattr(_WORKSPACE, "buffers", None)
+    if cache is None:
+        cache = _WORKSPACE.buffers = {}
+    need = rows * (c_in + c_out)
+    buf = cache.get(key)
+    if buf is None or buf.numel() < need:
+        # a normal tensor even when made under inference_mode: it is written in either mode
+        with torch.inference_mode(False):
+            buf = cache[key] = torch.empty(max(need, 1), dtype=like.dtype, device=like.device)
+    return buf[:rows * c_in].view(rows, c_in), buf[rows * c_in:need].view(rows, c_out)
+
+
+__all__ = ["gather_rows", "scatter_add_rows", "workspace"]

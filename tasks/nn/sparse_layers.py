@@ -22,35 +22,14 @@ not supported.
 from __future__ import annotations
 
 import math
-import threading
 
 import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
 from tasks.nn.kernel_map import KernelMap, decode_keys, encode_keys
-from tasks.nn.row_kernels import gather_rows, scatter_add_rows
+from tasks.nn.row_kernels import gather_rows, scatter_add_rows, workspace
 from tasks.nn.sparse_tensor import SparseTensor
-
-
-_WORKSPACE = threading.local()
-
-
-def _workspace(like: torch.Tensor, rows: int, c_in: int, c_out: int):
-    """Two scratch matrices (rows, c_in) and (rows, c_out) of ``like``'s dtype and device, cut
-    from one buffer per thread that only grows: a convolution's gathers and products never leave
-    it, and a fresh buffer of tens of MB per convolution is fresh memory from the kernel every
-    time (glibc maps blocks over 32 MB anew on each allocation), whose page faults cost more
-    than the copies into it."""
-    key = (like.dtype, like.device)
-    cache = getattr(_WORKSPACE, "buffers", None)
-    if cache is None:
-        cache = _WORKSPACE.buffers = {}
-    need = rows * (c_in + c_out)
-    buf = cache.get(key)
-    if buf is None or buf.numel() < need:
-        buf = cache[key] = like.new_empty(max(need, 1))
-    return buf[:rows * c_in].view(rows, c_in), buf[rows * c_in:need].view(rows, c_out)
 
 
 def _gather_gemm_scatter(feats: torch.Tensor, weight: torch.Tensor, in_idx: torch.Tensor,
@@ -58,7 +37,7 @@ def _gather_gemm_scatter(feats: torch.Tensor, weight: torch.Tensor, in_idx: torc
     """out[out_idx] += feats[in_idx] @ weight[k], offset by offset; weight (K, C_in, C_out).
 
     The gathered rows and their products go to two scratch matrices sized for the largest
-    offset, cut from the thread's workspace (``_workspace``): a fresh multi-MB tensor per offset
+    offset, cut from the thread's workspace (``row_kernels.workspace``): a fresh multi-MB tensor per offset
     or per call costs page faults."""
     ident = km.identity_k
     if ident is not None:
@@ -66,7 +45,7 @@ def _gather_gemm_scatter(feats: torch.Tensor, weight: torch.Tensor, in_idx: torc
     else:
         out = feats.new_zeros((n_out, weight.shape[2]))
     largest = max((b - a for k, a, b in km.splits if k != ident), default=0)
-    gathered, product = _workspace(feats, largest, feats.shape[1], weight.shape[2])
+    gathered, product = workspace(feats, largest, feats.shape[1], weight.shape[2])
     for k, a, b in km.splits:
         if k == ident:
             continue

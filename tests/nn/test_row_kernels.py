@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from tasks.nn import sparse_layers
+from tasks.nn import row_kernels, sparse_layers
 from tasks.nn.row_kernels import gather_rows, scatter_add_rows
 from tasks.nn.sparse_tensor import SparseTensor
 
@@ -91,3 +91,19 @@ def test_convolutions_on_two_threads_use_their_own_workspaces():
         threaded = list(pool.map(run, scenes * 3))
     for i, out in enumerate(threaded):
         assert torch.equal(out, alone[i % len(scenes)])
+
+
+def test_the_workspace_serves_inference_mode_and_autograd_alike():
+    """A network step runs under ``inference_mode``, training with autograd, in one process."""
+    g = torch.Generator().manual_seed(4)
+    coords = torch.unique(torch.randint(0, 10, (400, 3), generator=g), dim=0)
+    coords = torch.cat([torch.zeros(len(coords), 1, dtype=torch.long), coords], 1)
+    feats = torch.randn(len(coords), 8, generator=g)
+    conv = sparse_layers.SubMConv3d(8, 8, 3)
+    row_kernels._WORKSPACE.buffers = {}  # the buffer is made under inference_mode
+    with torch.inference_mode():
+        first = conv(SparseTensor(feats, coords)).feats.clone()
+    x = SparseTensor(feats.clone().requires_grad_(True), coords)
+    out = conv(x).feats
+    out.sum().backward()
+    assert torch.equal(out.detach(), first) and x.feats.grad is not None
