@@ -51,11 +51,13 @@ def _scatter_add(out, idx, src):
             out[o, j] += src[i, j]
 
 
-def _compiled(*tensors: torch.Tensor) -> bool:
-    t0 = tensors[0]
-    return (t0.device.type == "cpu" and t0.dtype in _DTYPES
-            and all(t.dtype == t0.dtype or t.dtype == torch.long for t in tensors)
-            and all(t.is_contiguous() for t in tensors))
+def _compiled(rows: torch.Tensor, other: torch.Tensor, idx: torch.Tensor) -> bool:
+    """Whether the loops take the call: two 2-D contiguous CPU matrices of one compiled dtype and
+    a contiguous int64 row index (the shapes are each wrapper's own check)."""
+    return (rows.device.type == "cpu" and rows.dtype in _DTYPES and other.dtype == rows.dtype
+            and other.device == rows.device == idx.device and idx.dtype == torch.long
+            and rows.dim() == other.dim() == 2 and idx.dim() == 1
+            and rows.is_contiguous() and other.is_contiguous() and idx.is_contiguous())
 
 
 def gather_rows(src: torch.Tensor, idx: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -63,8 +65,7 @@ def gather_rows(src: torch.Tensor, idx: torch.Tensor, out: torch.Tensor | None =
     devices go to ``index_select`` itself, which also raises their errors)."""
     if out is None:
         out = src.new_empty((idx.shape[0], src.shape[1]))
-    if (_compiled(src, idx, out) and idx.dtype == torch.long and src.dim() == out.dim() == 2
-            and out.shape == (idx.shape[0], src.shape[1])):
+    if _compiled(src, out, idx) and out.shape == (idx.shape[0], src.shape[1]):
         _gather(out.detach().numpy(), src.detach().numpy(), idx.numpy())
         return out
     return torch.index_select(src, 0, idx, out=out)
@@ -72,8 +73,7 @@ def gather_rows(src: torch.Tensor, idx: torch.Tensor, out: torch.Tensor | None =
 
 def scatter_add_rows(out: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
     """``out.index_add_(0, idx, src)`` for 2-D ``out`` / ``src``, in place; returns ``out``."""
-    if (_compiled(out, idx, src) and idx.dtype == torch.long and src.dim() == out.dim() == 2
-            and src.shape == (idx.shape[0], out.shape[1])):
+    if _compiled(out, src, idx) and src.shape == (idx.shape[0], out.shape[1]):
         _scatter_add(out.detach().numpy(), idx.numpy(), src.detach().numpy())
         return out
     return out.index_add_(0, idx, src)

@@ -278,12 +278,13 @@ class SparseBatchNorm(nn.BatchNorm1d):
         super().__init__(num_features, *args, **kwargs)
         # ``inplace``: where the input is a fresh tensor nobody else reads (a convolution's
         # output), eval without autograd normalises it in place: bit for bit the same values,
-        # without a new buffer (half the time of a 100k-voxel layer: no allocation, no page faults)
+        # without a new buffer to allocate and fault in (benchmarks/forward_ab.py)
         self.inplace = inplace
 
     def _in_place(self, feats: torch.Tensor) -> bool:
         return (self.inplace and not self.training and not torch.is_grad_enabled()
-                and self.running_mean is not None and feats.device.type == "cpu"
+                and self.running_mean is not None and self.weight is not None
+                and feats.device.type == "cpu"
                 and feats.dtype == self.weight.dtype == self.running_mean.dtype
                 and feats.dim() == 2 and feats.is_contiguous())
 

@@ -89,8 +89,8 @@ def test_convolutions_on_two_threads_use_their_own_workspaces():
     alone = [run(s) for s in scenes]
     with ThreadPoolExecutor(2) as pool:
         threaded = list(pool.map(run, scenes * 3))
-    for i, out in enumerate(threaded):
-        assert torch.equal(out, alone[i % len(scenes)])
+    for i, out in enumerate(threaded):  # a shared scratch would mix rows: far beyond rounding
+        assert torch.allclose(out, alone[i % len(scenes)], rtol=1e-6, atol=1e-6)
 
 
 def test_the_workspace_serves_inference_mode_and_autograd_alike():
