@@ -2,7 +2,8 @@
 when ``network.checkpoint`` names a checkpoint (``tasks/nn/checkpoints.py``):
 
     net_inputs  the TSDF mesh voxelised at the network's voxel size + the views (keyframes chosen
-                by ``select_views(mode="spread")``, label / probability maps per ``network.masks``,
+                per ``network.view_selection``: spread in time, or the most voxels seen together),
+                label / probability maps per ``network.masks``,
                 tracked poses, depth) at the network's image size
     pyramid     ResNet-18 feature pyramid per view (levels L1..L4)
     projection  per encoder level: the (voxel, view) pairs of B_k and their sampled features
@@ -47,12 +48,13 @@ from tasks.segmentation import label_fusion
 from tasks.metrics import semantic as semantic_metrics
 from tasks.nn import checkpoints
 from tasks.nn.network_config import PAPER_LEVELS, NetworkConfig, encoder_level
-from tasks.nn.scene_inputs import make_views, select_views, train_ids_to_nyu40, voxelize_points
+from tasks.nn.scene_inputs import coverage_views, make_views, select_views, train_ids_to_nyu40, voxelize_points
 from tasks.nn.sp_block import SemanticReconNet, SurfacePoints, Views
 from tasks.nn.sparse import SparseTensor
 
 VERSION = "1"  # of this module's logic (view choice, voxelisation call, what is stored)
 MASK_SOURCES = ("consistent", "raw", "oracle")
+VIEW_SELECTIONS = ("spread", "coverage")
 LEVELS = tuple(encoder_level(i) for i in PAPER_LEVELS)  # 4, 3, 2, 1
 
 
@@ -156,6 +158,23 @@ def _keyframe_maps(ctx: SceneContext, inputs: Mapping[str, zarr.Group], picked: 
     raise ValueError(f"network.masks must be one of {MASK_SOURCES}, got {source!r}")
 
 
+def _pick_views(ctx: SceneContext, fr: zarr.Group, poses: np.ndarray, frames_idx: np.ndarray,
+                vertices: np.ndarray, point_to_voxel: np.ndarray, num_voxels: int) -> np.ndarray:
+    """Which of the tracked keyframes (frames ``frames_idx``) the network sees, per
+    ``network.view_selection``: ``spread`` evenly over the sequence, or ``coverage``, the views
+    that together see the most voxels (each keyframe's depth-tested mesh vertices, by label
+    fusion's visibility rule, mapped to their voxels)."""
+    num_views, mode = int(ctx.cfg.network.num_views), str(ctx.cfg.network.view_selection)
+    if mode == "spread":
+        return select_views(len(frames_idx), num_views, "spread")
+    if mode != "coverage":
+        raise ValueError(f"network.view_selection must be one of {VIEW_SELECTIONS}, got {mode!r}")
+    camera, params = read_camera(fr), label_fusion.FusionParams()
+    seen = [point_to_voxel[label_fusion.visible_pixels(vertices, fr["depth"][int(i)], poses[int(i)], camera, params)[0]]
+            for i in frames_idx]  # fmt: skip
+    return coverage_views(seen, num_views, num_voxels)
+
+
 # -- the steps -------------------------------------------------------------------------------------
 def compute_net_inputs(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
     config = checkpoint_info(ctx.cfg).config
@@ -179,7 +198,7 @@ def compute_net_inputs(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: A
         return  # the 3D branch alone reads no views: its inputs do not change with network.masks
     keys, poses = inputs["segment"]["keyframes"][:], po["poses"][:]
     tracked = np.flatnonzero(np.all(np.isfinite(poses[keys].reshape(len(keys), -1)), axis=1))
-    picked = tracked[select_views(len(tracked), int(ctx.cfg.network.num_views), "spread")]
+    picked = tracked[_pick_views(ctx, fr, poses, keys[tracked], vertices, vox.point_to_voxel, len(vox.coords))]
     w.attrs["num_views"] = len(picked)  # not the mask source: equal maps must give equal digests
     if len(picked) == 0:
         return  # no tracked keyframe: the SP-Block contributes zeros

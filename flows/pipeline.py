@@ -153,7 +153,7 @@ SEMANTIC = StepGroup("semantic", "segment, masks, labels, mask_agreement", seman
 ))  # fmt: skip
 
 NETWORK = StepGroup("network", "network", network_reason, (
-    Step("net_inputs", _NET_CONFIG, ("network.masks", "network.num_views"), (*_SCENE, "segment", "masks"),
+    Step("net_inputs", _NET_CONFIG, ("network.masks", "network.num_views", "network.view_selection"), (*_SCENE, "segment", "masks"),
          _network("compute_net_inputs"), in_graph=_has_checkpoint, needs=_CKPT),
     Step("pyramid", _network("pyramid_version"), (), ("net_inputs",), _network("compute_pyramid"), in_graph=_with_2d, needs=_CKPT),
     Step("projection", _NET_CONFIG, (), ("net_inputs", "pyramid"), _network("compute_projection"), in_graph=_with_2d,

@@ -17,6 +17,7 @@ Conventions (shared with ``tasks.nn.sparse_tensor.voxelize`` and ``tasks.nn.sp_b
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -167,6 +168,29 @@ def select_views(num_keyframes: int, num_views: int, mode: str = "spread", gener
     raise ValueError(f"view selection mode must be 'spread' or 'random', got {mode!r}")
 
 
+def coverage_views(visible: Sequence[np.ndarray], num_views: int, num_items: int) -> np.ndarray:
+    """Indices (sorted, int64) of ``min(num_views, len(visible))`` keyframes chosen greedily to
+    see the most items (voxels) together: each pick is the keyframe that adds the most items not
+    yet seen (ties: the earliest keyframe), so 5 views cover the scene as far as 5 can, where an
+    even spread over time can spend views on one wall the camera lingered at. ``visible[k]``: the
+    item ids (in ``0..num_items-1``) keyframe ``k`` sees. Once every item is seen, the remaining
+    picks go to the keyframes that see the most items, which adds second looks where they count."""
+    v = min(int(num_views), len(visible))
+    if v < 0 or num_items < 0:
+        raise ValueError(f"counts must be >= 0, got {num_views} views, {num_items} items")
+    sets = [np.unique(np.asarray(s, np.int64)) for s in visible]
+    seen = np.zeros(int(num_items), bool)
+    picked: list[int] = []
+    for _ in range(v):
+        gain = np.array([-1 if k in picked else int((~seen[s]).sum()) for k, s in enumerate(sets)])
+        if gain.max() <= 0:  # nothing new to see: the largest views not yet picked
+            gain = np.array([-1 if k in picked else len(s) for k, s in enumerate(sets)])
+        k = int(np.argmax(gain))  # first maximum: the earliest keyframe on ties
+        picked.append(k)
+        seen[sets[k]] = True
+    return np.sort(np.asarray(picked, np.int64))
+
+
 def _nearest_rows_cols(src_hw: tuple[int, int], dst_hw: tuple[int, int]):
     """Source row / column of each destination pixel for a nearest resize that keeps pixel
     centres at integers (the convention of ``PinholeCamera.scaled``): destination pixel ``j``
@@ -215,5 +239,5 @@ def make_views(labels_nyu40: np.ndarray, probabilities: np.ndarray | None, poses
 
 
 __all__ = ["IGNORE_INDEX", "NUM_TRAIN_CLASSES", "VoxelInput", "make_views", "nyu40_to_train_ids",
-           "point_targets", "select_views", "train_ids_to_nyu40", "voxel_targets",
+           "point_targets", "select_views", "coverage_views", "train_ids_to_nyu40", "voxel_targets",
            "voxelize_points"]

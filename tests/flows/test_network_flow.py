@@ -86,6 +86,32 @@ def test_changing_the_views_source_recomputes_only_the_network_steps(scene):
         assert 0 <= m["miou"] <= 1
 
 
+def test_coverage_views_see_the_most_voxels(scene):
+    """network.view_selection=coverage: with one view, the keyframe that sees the most voxels
+    (label fusion's depth-tested visibility), at least as many as the spread choice; only the
+    network steps rerun."""
+    from flows.artifacts import read_camera
+    from tasks.segmentation.label_fusion import FusionParams, visible_pixels
+
+    store = ArtifactStore(scene["cfg"]().paths.store)
+    chosen = {}
+    for mode in ("spread", "coverage"):
+        run = reconstruct(scene["cfg"]("network.num_views=1", f"network.view_selection={mode}"), str(scene["root"] / mode))
+        assert computed(run.metrics) <= set(NETWORK_2D), mode
+        chosen[mode] = store.open(run.outcomes["net_inputs"].ref)["view_frames"][:]
+    art = {k: store.open(run.outcomes[k].ref) for k in ("frames", "poses", "tsdf", "segment", "net_inputs")}
+    fr, poses, vertices = art["frames"], art["poses"]["poses"][:], art["tsdf"]["vertices"][:]
+    point_to_voxel = art["net_inputs"]["point_to_voxel"][:]
+
+    def voxels_seen(frame):
+        vid = visible_pixels(vertices, fr["depth"][int(frame)], poses[int(frame)], read_camera(fr), FusionParams())[0]
+        return len(np.unique(point_to_voxel[vid]))
+
+    best = max(voxels_seen(k) for k in art["segment"]["keyframes"][:])
+    assert chosen["coverage"].shape == chosen["spread"].shape == (1,)
+    assert voxels_seen(chosen["coverage"][0]) == best >= voxels_seen(chosen["spread"][0])
+
+
 def test_new_weights_recompute_the_weight_dependent_steps_only(scene):
     other = random_checkpoint(scene["root"] / "tiny_seed1.pt", "tiny", seed=1)
     m = reconstruct(scene["cfg"](checkpoint=other), str(scene["root"] / "seed1")).metrics

@@ -8,7 +8,7 @@ from tasks.geometry.camera import PinholeCamera
 from tasks.segmentation.labels import NYU40_ID, SCANNET20_IDS
 from tasks.nn.network_config import network_config
 from tasks.nn.scene_inputs import (IGNORE_INDEX, make_views, nyu40_to_train_ids, point_targets,
-                                   select_views, train_ids_to_nyu40, voxel_targets,
+                                   coverage_views, select_views, train_ids_to_nyu40, voxel_targets,
                                    voxelize_points)
 from tasks.nn.sp_block import voxel_centres
 
@@ -106,6 +106,25 @@ def test_random_views_are_distinct_sorted_and_seeded():
     assert len(set(c.tolist())) == 5 and c.max() < 50
     with pytest.raises(ValueError, match="spread"):
         select_views(5, 2, "every")
+
+
+def test_coverage_views_add_the_most_unseen_voxels_each():
+    sees = [np.arange(10), np.arange(9), np.arange(10, 15), np.array([15]), np.arange(12, 16)]
+    assert coverage_views(sees, 1, 16).tolist() == [0]
+    assert coverage_views(sees, 2, 16).tolist() == [0, 2]  # 5 new voxels, where 1 adds none
+    assert coverage_views(sees, 3, 16).tolist() == [0, 2, 3]  # 15 is the one left; 3 and 4 tie: the earlier
+    # everything seen: the further picks are the largest views left (second looks), not repeats
+    assert coverage_views(sees, 4, 16).tolist() == [0, 1, 2, 3]
+    assert coverage_views(sees, 9, 16).tolist() == [0, 1, 2, 3, 4]  # fewer keyframes than views
+    assert coverage_views([], 5, 16).tolist() == []
+
+
+def test_coverage_views_beat_an_even_spread_where_the_camera_lingers():
+    # 10 keyframes: the first 8 look at one wall (voxels 0..99), the last 2 at two others
+    sees = [np.arange(100)] * 8 + [np.arange(100, 160), np.arange(160, 200)]
+    spread, cover = select_views(10, 2, "spread"), coverage_views(sees, 2, 200)
+    union = (lambda pick: len(set(np.concatenate([sees[k] for k in pick]).tolist())))  # noqa: E731
+    assert union(cover) == 160 > union(spread) == 100
 
 
 def test_views_are_resized_with_consistent_intrinsics():
