@@ -62,6 +62,16 @@ def room_parts(cfg, seed: int, overrides: dict, out: str) -> dict:
     return parts
 
 
+METHODS = ("(c) network", "(e) label fusion")
+
+
+def absent_classes(parts: dict, method: str) -> dict:
+    """{class: GT vertices} that ``method`` labels as a class without GT vertices in the room."""
+    c = parts[(method, "in a view")] + parts[(method, "in no view")]
+    gt, predicted = c.sum(axis=1), c[:, :len(sm.SCANNET20_SHORT)].sum(axis=0)
+    return {sm.SCANNET20_SHORT[i]: int(predicted[i]) for i in np.flatnonzero((gt == 0) & (predicted > 0))}
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, help="the (b)-(d) network of the ablation")
@@ -69,6 +79,9 @@ def main(argv=None) -> None:
     p.add_argument("--test-seeds", type=int, nargs="+", required=True)
     p.add_argument("--views", type=int, default=5)
     p.add_argument("--selections", nargs="+", default=["spread", "coverage"])
+    p.add_argument("--per-class", action="store_true",
+                   help="also the per-class IoU of each part, and per room the classes each method "
+                        "predicts on GT vertices though the room has none of them")
     args = p.parse_args(argv)
     cfg = ablation.compose(["runner.progress=false", "segmenter=simulated"], config_name="train")
     print("| views chosen | observed GT vertices in a view | method | mIoU in a view | acc in a view "
@@ -78,10 +91,17 @@ def main(argv=None) -> None:
                      "network.num_views": args.views, "network.view_selection": selection}
         pooled: dict = {}
         for seed in args.test_seeds:
-            for key, c in room_parts(cfg, seed, overrides, args.out).items():
+            parts = room_parts(cfg, seed, overrides, args.out)
+            for key, c in parts.items():
                 pooled[key] = pooled.get(key, 0) + c
+            if args.per_class:
+                print(f"room {seed} ({selection}), predicted classes the room lacks (GT vertices): "
+                      + "; ".join(f"{m} {absent_classes(parts, m)}" for m in METHODS))
         inside, total = pooled.pop(("share", "in a view"))
-        for method in ("(c) network", "(e) label fusion"):
+        if args.per_class:
+            print(sm.per_class_table({f"{m}, {part}": c for (m, part), c in pooled.items()},
+                                     with_mean=True).to_string())
+        for method in METHODS:
             a, b = pooled[(method, "in a view")], pooled[(method, "in no view")]
             acc = (lambda c: np.trace(c[:, :20]) / max(c.sum(), 1))  # noqa: E731
             print(f"| {selection} {args.views} | {inside / total:.3f} ({inside} of {total}) | {method} | "
