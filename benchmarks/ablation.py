@@ -91,9 +91,15 @@ def parse_args(argv=None):
     p.add_argument("--class-balance", type=float, default=None,
                    help="cross-entropy class weights frequency^-b (default: conf/train.yaml's "
                         "train.class_balance); other than 0 adds -cb<b> to the folder")
+    p.add_argument("--class-balance-3d", type=float, default=None,
+                   help="class weights of variant (a) alone (default: --class-balance); the "
+                        "validation rooms favour 0.5 for the 3D branch and 0 with views")
     p.add_argument("--mask-views", type=float, default=0.0,
                    help="share of the (b)-(d) network's training iterations with the simulated "
                         "segmenter's consistent masks as views (train.mask_views)")
+    p.add_argument("--test-only", action="store_true",
+                   help="score the trained folders in --out without building the training scenes "
+                        "(a missing model.pt is an error)")
     p.add_argument("--no-augment", action="store_true",
                    help="train without conf/train.yaml's train.augment (the runs before it)")
     p.add_argument("--out", default=os.path.join(ROOT, "outputs", "ablation"))
@@ -110,6 +116,8 @@ def train_variant(cfg, samples, preset: str, seed: int, args) -> str:
         suffix += f"-{schedule}{args.epochs}"
     balance = (float(cfg.train.get("class_balance", 0.0)) if args.class_balance is None
                else args.class_balance)
+    if args.class_balance_3d is not None and not network_config(preset).use_2d:
+        balance = args.class_balance_3d
     if balance:
         suffix += f"-cb{balance:g}"
     mask_views = args.mask_views if network_config(preset).use_2d else 0.0
@@ -117,6 +125,11 @@ def train_variant(cfg, samples, preset: str, seed: int, args) -> str:
         suffix += f"-mv{mask_views:g}"
     folder = os.path.join(args.out, f"{preset}-seed{seed}{suffix}")
     path = os.path.join(folder, "model.pt")
+    if samples is None:  # --test-only: score what was trained
+        if not os.path.isfile(path):
+            raise SystemExit(f"--test-only: {path} is missing; train it first "
+                             "(the same command without --test-only)")
+        return path
     params = TrainParams(epochs=args.epochs, num_views=args.num_views, seed=seed,
                          lr=float(cfg.train.lr), momentum=float(cfg.train.momentum),
                          weight_decay=float(cfg.train.weight_decay), checkpoint_every=20,
@@ -149,11 +162,13 @@ def main(argv=None) -> None:
     cfg = compose([*args.overrides, "runner.progress=false"], config_name="train")
     test_cfg = compose([*args.overrides, "runner.progress=false", "segmenter=simulated"],
                        config_name="train")
-    print(f"building {len(args.train_seeds)} training scenes ...", flush=True)
+    if not args.test_only:
+        print(f"building {len(args.train_seeds)} training scenes ...", flush=True)
     # one set of samples for both presets: "-3d" has the same voxel size and ignores the views
     with_masks = args.mask_views > 0  # the masks of train.mask_segmenter (simulated)
-    samples = build_samples(cfg, args.train_seeds, network_config(args.network),
-                            os.path.join(args.out, "train_scenes"), with_masks=with_masks)
+    samples = None if args.test_only else build_samples(
+        cfg, args.train_seeds, network_config(args.network), os.path.join(args.out, "train_scenes"),
+        with_masks=with_masks)
     pooled: dict[str, dict[int, np.ndarray]] = {v: {} for v in ORDER}
     test_views = args.num_views if args.test_views is None else args.test_views
     for seed in args.seeds:
