@@ -37,6 +37,10 @@ views at the mesh vertices in that route (``SPBlockConfig.fine_sampling``); with
 its views in a share P of the iterations (``train.mask_views``; folders ``...-mv<P>``); the 3D
 variant has no views and keeps its folders.
 
+``--class-balance-3d B`` gives variant (a) its own class weights (the validation rooms favour
+0.5 for the 3D branch alone and 0 for the network with views); ``--test-only`` scores the trained
+folders in ``--out`` again (other test rooms or view rules) without building the training scenes.
+
 Everything is cached in the store (scenes, network steps) and in ``--out`` (one training folder
 per variant and seed, resumed when present), so a rerun only recomputes what changed.
 """
