@@ -169,6 +169,7 @@ def _pick_views(ctx: SceneContext, fr: zarr.Group, poses: np.ndarray, frames_idx
         return select_views(len(frames_idx), num_views, "spread")
     if mode != "coverage":
         raise ValueError(f"network.view_selection must be one of {VIEW_SELECTIONS}, got {mode!r}")
+    # label fusion's default tolerances, not the fusion group's: those are not in this step's key
     camera, params = read_camera(fr), label_fusion.FusionParams()
     seen = [point_to_voxel[label_fusion.visible_pixels(vertices, fr["depth"][int(i)], poses[int(i)], camera, params)[0]]
             for i in frames_idx]  # fmt: skip
