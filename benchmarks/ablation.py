@@ -150,13 +150,20 @@ def train_variant(cfg, samples, preset: str, seed: int, args) -> str:
     return path
 
 
-def test_confusion(cfg, seed: int, overrides: dict, step: str, out: str) -> np.ndarray:
-    """The ground-truth-vertex confusion of ``step`` (net_score / labels) on test scene ``seed``."""
+def test_run(cfg, seed: int, overrides: dict, out: str):
+    """The (cached) flow run of test scene ``seed`` with ``overrides`` and its artifacts:
+    (the scene's config, {step: opened artifact})."""
     scene = scene_config(cfg, seed)
     for k, v in overrides.items():
         OmegaConf.update(scene, k, v)
     run = reconstruct(scene, os.path.join(out, "scenes", f"seed{seed}"))
-    return ArtifactStore(cfg.paths.store).open(run.outcomes[step].ref)["gt_confusion"][:]
+    store = ArtifactStore(cfg.paths.store)
+    return scene, {step: store.open(o.ref) for step, o in run.outcomes.items()}
+
+
+def test_confusion(cfg, seed: int, overrides: dict, step: str, out: str) -> np.ndarray:
+    """The ground-truth-vertex confusion of ``step`` (net_score / labels) on test scene ``seed``."""
+    return test_run(cfg, seed, overrides, out)[1][step]["gt_confusion"][:]
 
 
 def main(argv=None) -> None:

@@ -25,7 +25,6 @@ import os
 import sys
 
 import numpy as np
-from omegaconf import OmegaConf
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -36,33 +35,29 @@ from tasks.metrics import semantic as sm  # noqa: E402
 from tasks.segmentation import label_fusion  # noqa: E402
 
 
+METHODS = ("(c) network", "(e) label fusion")
+
+
 def room_parts(cfg, seed: int, overrides: dict, out: str) -> dict:
     """One room's confusions of (c) and (e), split into the observed GT vertices in a view / in none."""
-    scene = ablation.scene_config(cfg, seed)
-    for k, v in overrides.items():
-        OmegaConf.update(scene, k, v)
-    run = ablation.reconstruct(scene, os.path.join(out, "scenes", f"seed{seed}"))
-    store = ablation.ArtifactStore(cfg.paths.store)
-    art = {k: store.open(run.outcomes[k].ref) for k in ("frames", "poses", "tsdf", "score", "net_inputs", "decode", "labels")}
+    scene, art = ablation.test_run(cfg, seed, overrides, out)
     fr, poses, vertices = art["frames"], art["poses"]["poses"][:], art["tsdf"]["vertices"][:]
     in_view = np.zeros(len(vertices), bool)
     for i in art["net_inputs"]["view_frames"][:]:
         in_view[label_fusion.visible_pixels(vertices, fr["depth"][int(i)], poses[int(i)], read_camera(fr))[0]] = True
     gt_labels, observed = fr["gt_vertex_labels"][:], art["score"]["gt_vertex_observed"][:]
-    parts = {}
-    for method, labels in (("(c) network", art["decode"]["vertex_labels"][:]), ("(e) label fusion", art["labels"]["vertex_labels"][:])):
-        scored = label_fusion.score_on_ground_truth(vertices, labels, poses, fr["gt_poses"][:], fr["gt_vertices"][:], gt_labels,
-                                                    float(scene.network.transfer_distance_m), observed)  # fmt: skip
-        near = scored.nearest
-        pred = np.where(near >= 0, labels[np.maximum(near, 0)], 0)
-        seen = np.where(near >= 0, in_view[np.maximum(near, 0)], False)
+    network, fusion = art["decode"]["vertex_labels"][:], art["labels"]["vertex_labels"][:]
+    # the GT vertex -> reconstructed vertex transfer, as the steps score (the same for both methods)
+    near = label_fusion.score_on_ground_truth(vertices, network, poses, fr["gt_poses"][:], fr["gt_vertices"][:], gt_labels,
+                                              float(scene.network.transfer_distance_m), observed).nearest  # fmt: skip
+    hit = near >= 0
+    seen = np.where(hit, in_view[np.maximum(near, 0)], False)
+    parts = {("share", "in a view"): np.array([(observed & seen).sum(), observed.sum()])}
+    for method, labels in zip(METHODS, (network, fusion)):
+        pred = np.where(hit, labels[np.maximum(near, 0)], 0)
         for part, mask in (("in a view", observed & seen), ("in no view", observed & ~seen)):
             parts[(method, part)] = sm.confusion_matrix(gt_labels[mask], pred[mask])
-        parts[("share", "in a view")] = np.array([(observed & seen).sum(), observed.sum()])
     return parts
-
-
-METHODS = ("(c) network", "(e) label fusion")
 
 
 def absent_classes(parts: dict, method: str) -> dict:
