@@ -74,7 +74,7 @@ RANGES: dict[str, Check] = {
     "fusion.mode": one_of("count", "bayes"), "fusion.depth_tol_m": at_least(0), "fusion.depth_tol_rel": at_least(0),
     "fusion.min_instance_vertices": integer(0), "fusion.transfer_distance_m": positive,
     "network.masks": one_of("consistent", "raw", "oracle"), "network.num_views": integer(1),
-    "network.view_selection": one_of("spread", "coverage"),
+    "network.view_selection": one_of("spread", "coverage"), "network.classes": one_of("all", "views"),
     "network.transfer_distance_m": positive, "network.threads": integer(1),
     "scoring.threshold_m": positive, "scoring.gt_density_per_m2": positive,
     "scoring.visibility_frame_stride": integer(1), "scoring.visibility_tolerance_m": positive,

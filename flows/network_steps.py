@@ -8,7 +8,8 @@ when ``network.checkpoint`` names a checkpoint (``tasks/nn/checkpoints.py``):
     pyramid     ResNet-18 feature pyramid per view (levels L1..L4)
     projection  per encoder level: the (voxel, view) pairs of B_k and their sampled features
     dot         per encoder level: DoT + max over views, one feature row per voxel
-    decode      MinkUNet with the fused features -> per-voxel logits and labels, per-vertex labels
+    decode      MinkUNet with the fused features -> per-voxel logits and labels (the best class
+                of all, or of those the views show: ``network.classes``), per-vertex labels
     net_score   the vertex labels scored on the ground-truth mesh as the ``labels`` step scores
 
 A checkpoint whose network has no 2D branch (``use_2d`` false, the ``-3d`` presets) runs
@@ -48,13 +49,15 @@ from tasks.segmentation import label_fusion
 from tasks.metrics import semantic as semantic_metrics
 from tasks.nn import checkpoints
 from tasks.nn.network_config import PAPER_LEVELS, NetworkConfig, encoder_level
-from tasks.nn.scene_inputs import coverage_views, make_views, select_views, train_ids_to_nyu40, voxelize_points
+from tasks.nn.scene_inputs import (argmax_over, classes_in_views, coverage_views, make_views, select_views,
+                                   train_ids_to_nyu40, voxelize_points)
 from tasks.nn.sp_block import SemanticReconNet, SurfacePoints, Views
 from tasks.nn.sparse import SparseTensor
 
 VERSION = "1"  # of this module's logic (view choice, voxelisation call, what is stored)
 MASK_SOURCES = ("consistent", "raw", "oracle")
 VIEW_SELECTIONS = ("spread", "coverage")
+CLASS_RULES = ("all", "views")  # network.classes
 LEVELS = tuple(encoder_level(i) for i in PAPER_LEVELS)  # 4, 3, 2, 1
 
 
@@ -255,6 +258,19 @@ def compute_dot(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artifact
         w.put(f"pooled_l{lvl}", f.cpu().numpy())
 
 
+def _allowed_classes(ctx: SceneContext, ni: zarr.Group) -> np.ndarray | None:
+    """The classes a voxel may take, per ``network.classes``: ``all``, or ``views``, those the
+    views' masks show, and wall and floor (a class no view shows is one the network has no 2D
+    evidence of, and under ScanNet's pooled rules one predicted in a room without it scores an
+    IoU of 0). None (every class) for ``all`` and for a network or scene without views."""
+    mode = str(ctx.cfg.network.classes)
+    if mode not in CLASS_RULES:
+        raise ValueError(f"network.classes must be one of {CLASS_RULES}, got {mode!r}")
+    if mode == "all" or "view_labels" not in ni:
+        return None
+    return classes_in_views(ni["view_labels"][:])
+
+
 def compute_decode(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: ArtifactWriter) -> None:
     model, ni = _load(ctx), inputs["net_inputs"]
     device = ctx.cfg.network.device
@@ -266,8 +282,8 @@ def compute_decode(ctx: SceneContext, inputs: Mapping[str, zarr.Group], w: Artif
             levels = model.sp_block.levels  # LEVELS, then 0 with the finest-level route
             extra = model.sp_block.extras(x, {lvl: torch.as_tensor(dot[f"pooled_l{lvl}"][:], device=device) for lvl in levels})
         logits = model.decode(x, extra).feats.float().cpu().numpy()
-    voxel_labels = train_ids_to_nyu40(logits.argmax(axis=1)).astype(np.uint16)
-    w.put("logits", logits)
+    voxel_labels = train_ids_to_nyu40(argmax_over(logits, _allowed_classes(ctx, ni))).astype(np.uint16)
+    w.put("logits", logits)  # not restricted: the network's own scores
     w.put("voxel_labels", voxel_labels)
     w.put("vertex_labels", voxel_labels[ni["point_to_voxel"][:]])  # each TSDF vertex takes its voxel's
     w.attrs["network"] = model.config.name

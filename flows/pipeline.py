@@ -159,7 +159,8 @@ NETWORK = StepGroup("network", "network", network_reason, (
     Step("projection", _NET_CONFIG, (), ("net_inputs", "pyramid"), _network("compute_projection"), in_graph=_with_2d,
          needs=_CKPT),
     Step("dot", _WEIGHTS, (), ("net_inputs", "projection"), _network("compute_dot"), in_graph=_with_2d, needs=_CKPT),
-    Step("decode", _WEIGHTS, (), ("net_inputs", "dot"), _network("compute_decode"), in_graph=_with_2d, needs=_CKPT),
+    Step("decode", _WEIGHTS, ("network.classes",), ("net_inputs", "dot"), _network("compute_decode"), in_graph=_with_2d,
+         needs=_CKPT),
     # A checkpoint of the 3D branch alone (the -3d presets): decode reads the voxels only.
     Step("decode", _WEIGHTS, (), ("net_inputs",), _network("compute_decode"), in_graph=_without_2d, needs=_CKPT),
     Step("net_score", _network("score_version"), ("network.transfer_distance_m",), (*_SCENE, "score", "decode"),

@@ -118,6 +118,29 @@ def train_ids_to_nyu40(ids) -> np.ndarray:
     return np.where(ok, table[np.where(ok, ids, 0)], 0)
 
 
+# Every indoor room has a floor and walls, and an instance segmenter's masks need not show them
+# (COCO's 80 classes have neither): the view-bounded labels always allow them.
+STRUCTURE_NYU40 = (1, 2)  # wall, floor
+
+
+def classes_in_views(view_labels_nyu40) -> np.ndarray:
+    """Which ScanNet-20 train ids (NUM_TRAIN_CLASSES,) bool the views' label maps show, plus wall
+    and floor (``STRUCTURE_NYU40``); ignore and unscored ids are not classes."""
+    ids = nyu40_to_train_ids(np.union1d(np.unique(np.asarray(view_labels_nyu40)), STRUCTURE_NYU40))
+    shown = np.zeros(NUM_TRAIN_CLASSES, bool)
+    shown[ids[ids != IGNORE_INDEX]] = True
+    return shown
+
+
+def argmax_over(logits: np.ndarray, allowed: np.ndarray | None) -> np.ndarray:
+    """Train id (N,) of each row's highest logit among the ``allowed`` classes (bool over the
+    columns); every class when ``allowed`` is None or allows none (nothing to restrict to)."""
+    logits = np.asarray(logits)
+    if allowed is None or not np.any(allowed):
+        return logits.argmax(axis=1)
+    return np.where(allowed[None, :], logits, -np.inf).argmax(axis=1)
+
+
 def point_targets(points: np.ndarray, gt_vertices: np.ndarray, gt_labels_nyu40: np.ndarray,
                   max_distance: float) -> np.ndarray:
     """Train id (P,) int64 of each point: that of the nearest ground-truth vertex within

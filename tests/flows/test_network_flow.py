@@ -112,6 +112,25 @@ def test_coverage_views_see_the_most_voxels(scene):
     assert voxels_seen(chosen["coverage"][0]) == best >= voxels_seen(chosen["spread"][0])
 
 
+def test_the_classes_the_views_show_bound_the_labels(scene):
+    """network.classes=views: each voxel takes its best class among those the views' masks show;
+    the logits are the network's own, and only decode and its score rerun."""
+    from tasks.nn.scene_inputs import classes_in_views, nyu40_to_train_ids
+
+    store = ArtifactStore(scene["cfg"]().paths.store)
+    run = reconstruct(scene["cfg"]("network.classes=views"), str(scene["root"] / "classes"))
+    assert computed(run.metrics) == {"decode", "net_score"}
+    ni, dec = store.open(run.outcomes["net_inputs"].ref), store.open(run.outcomes["decode"].ref)
+    before = store.open(scene["first"].outcomes["decode"].ref)
+    np.testing.assert_array_equal(dec["logits"][:], before["logits"][:])
+    shown = classes_in_views(ni["view_labels"][:])
+    assert shown.any() and not shown.all()
+    labels = nyu40_to_train_ids(dec["voxel_labels"][:])
+    assert shown[labels].all()
+    expected = np.where(shown, dec["logits"][:], -np.inf).argmax(axis=1)
+    np.testing.assert_array_equal(labels, expected)
+
+
 def test_new_weights_recompute_the_weight_dependent_steps_only(scene):
     other = random_checkpoint(scene["root"] / "tiny_seed1.pt", "tiny", seed=1)
     m = reconstruct(scene["cfg"](checkpoint=other), str(scene["root"] / "seed1")).metrics

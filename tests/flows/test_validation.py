@@ -81,6 +81,7 @@ def test_values_out_of_range_name_the_option():
     assert problems("keyframes.mode=sometimes") == ["keyframes.mode='sometimes': must be one of motion, every_n"]
     assert problems("network.view_selection=best") == [
         "network.view_selection='best': must be one of spread, coverage"]
+    assert problems("network.classes=some") == ["network.classes='some': must be one of all, views"]
     assert problems("tsdf.voxel_size=abc")[0].startswith("tsdf.voxel_size='abc'")
     assert problems("tracker=rgbd_odometry", "tracker.odometry.num_threads=-1")[0].startswith("tracker.odometry.num_threads=-1")
 

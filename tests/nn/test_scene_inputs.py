@@ -8,7 +8,7 @@ from tasks.geometry.camera import PinholeCamera
 from tasks.segmentation.labels import NYU40_ID, SCANNET20_IDS
 from tasks.nn.network_config import network_config
 from tasks.nn.scene_inputs import (IGNORE_INDEX, make_views, nyu40_to_train_ids, point_targets,
-                                   coverage_views, select_views, train_ids_to_nyu40, voxel_targets,
+                                   argmax_over, classes_in_views, coverage_views, select_views, train_ids_to_nyu40, voxel_targets,
                                    voxelize_points)
 from tasks.nn.sp_block import voxel_centres
 
@@ -155,3 +155,17 @@ def test_views_without_probabilities_or_depth():
     assert torch.allclose(views.images[:, -1], torch.tensor(1.0))  # 1 on labelled pixels
     with pytest.raises(ValueError, match="camera"):
         make_views(labels, None, np.eye(4)[None], PinholeCamera(32, 24, 1, 1, 0, 0), None, cfg)
+
+
+def test_the_classes_a_view_shows_are_its_scored_labels_and_the_rooms_structure():
+    views = np.array([[[0, 4, 4], [4, 13, 4]], [[0, 0, 39], [5, 5, 5]]])  # NYU40; 0 unlabelled, 13 unscored
+    # bed, chair, otherfurniture; wall and floor always (a COCO segmenter never shows them)
+    assert np.flatnonzero(classes_in_views(views)).tolist() == [0, 1, 3, 4, 19]
+    assert np.flatnonzero(classes_in_views(np.zeros((1, 2, 2), int))).tolist() == [0, 1]
+
+
+def test_argmax_over_the_allowed_classes_only():
+    logits = np.array([[3.0, 1.0, 2.0], [0.0, 5.0, 4.0]])
+    assert argmax_over(logits, None).tolist() == [0, 1]
+    assert argmax_over(logits, np.array([False, True, True])).tolist() == [2, 1]  # the best allowed
+    assert argmax_over(logits, np.zeros(3, bool)).tolist() == [0, 1]  # nothing allowed: no restriction

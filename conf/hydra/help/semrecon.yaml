@@ -27,7 +27,7 @@ template: |
     segmenter  learned masks R_rgb: simulated (default), oracle, model (YOLO-seg ONNX at segmenter.path), none; oracle/simulated need 2D labels
     masks      R_d + R* + the sparse semantic object map (t_iou, t_p1, t_p2, ...); masks=paper: the rules as written
     fusion     label fusion of the consistent masks onto the mesh (count | bayes votes)
-    network    the 2D-3D network's inference (network.checkpoint=<file>; masks, num_views, view_selection)
+    network    the 2D-3D network's inference (network.checkpoint=<file>; masks, num_views, view_selection, classes)
     scoring    ATE/RPE and reconstruction accuracy/completeness/F-score settings
     paths      store (artifact root) and outputs (run folders)
     runner     orchestrator (prefect | none), progress (bars in the driver, log lines from workers: runner.frame_progress, runner.progress_log_s),
