@@ -10,8 +10,9 @@ pooled over rooms (ScanNet rules: a class predicted in a room without it scores 
 vertex is "in a view" when the reconstructed vertex it takes its label from passes label
 fusion's depth test in one of the network's views.
 
-It reads the ablation's cached test runs (``benchmarks/ablation.py`` with the same ``--out``), so
-it reruns only what is not in the store.
+``--classes views`` bounds the network's labels to the classes its views show
+(``network.classes``). It reads the ablation's cached test runs (``benchmarks/ablation.py`` with
+the same ``--out``), so it reruns only what is not in the store.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/view_coverage.py \\
         --checkpoint outputs/ablation-i14-200-cov/small-fine-pts-seed0-aug-cb0.5/model.pt \\
@@ -74,6 +75,8 @@ def main(argv=None) -> None:
     p.add_argument("--test-seeds", type=int, nargs="+", required=True)
     p.add_argument("--views", type=int, default=5)
     p.add_argument("--selections", nargs="+", default=["spread", "coverage"])
+    p.add_argument("--classes", default="all", choices=["all", "views"],
+                   help="network.classes: the network's labels from every class, or from those its views show")
     p.add_argument("--per-class", action="store_true",
                    help="also the per-class IoU of each part, and per room the classes each method "
                         "predicts on GT vertices though the room has none of them")
@@ -83,7 +86,8 @@ def main(argv=None) -> None:
           "| mIoU in no view | acc in no view | mIoU all |\n|---|---|---|---|---|---|---|---|")
     for selection in args.selections:
         overrides = {"network.checkpoint": args.checkpoint, "network.masks": "consistent",
-                     "network.num_views": args.views, "network.view_selection": selection}
+                     "network.num_views": args.views, "network.view_selection": selection,
+                     "network.classes": args.classes}
         pooled: dict = {}
         for seed in args.test_seeds:
             parts = room_parts(cfg, seed, overrides, args.out)
@@ -99,7 +103,7 @@ def main(argv=None) -> None:
         for method in METHODS:
             a, b = pooled[(method, "in a view")], pooled[(method, "in no view")]
             acc = (lambda c: np.trace(c[:, :20]) / max(c.sum(), 1))  # noqa: E731
-            print(f"| {selection} {args.views} | {inside / total:.3f} ({inside} of {total}) | {method} | "
+            print(f"| {selection} {args.views}, classes {args.classes} | {inside / total:.3f} ({inside} of {total}) | {method} | "
                   f"{sm.miou(a):.3f} | {acc(a):.3f} | {sm.miou(b):.3f} | {acc(b):.3f} | {sm.miou(a + b):.3f} |")
 
 
