@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import hashlib
 
 import numpy as np
 import pytest
@@ -58,32 +57,43 @@ def test_frame_is_identical_whatever_the_order_of_access():
     assert _frames_equal(seq[4], seq[4])
 
 
-# Frame hashes made by the NumPy renderer that the compiled kernels replaced (tasks.synthetic
-# VERSION "1"): the frames' bytes are part of the generator's contract (cached artifacts, the
-# checkpoint's training rooms). Seed 1 sees glass (the IR-dropout blobs draw), seed 2 does not.
-# Key: (seed, width, height, num_frames, noise, frame); the camera path depends on num_frames.
+# Fingerprints of frames (tasks.synthetic VERSION "1"): the frames are part of the generator's
+# contract (cached artifacts, the checkpoint's training rooms), so a change to the rooms, the
+# camera path, the shading or the noise model must show here. Not their bytes: those depend on the
+# CPU (Embree's ray casts and numpy's SIMD maths round differently on AVX-512 and AVX2), so each
+# figure has a tolerance far below what any change to the generator moves it by. Seed 1 sees glass
+# (the IR-dropout blobs draw), seed 2 does not. Key: (seed, width, height, num_frames, noise,
+# frame); the camera path depends on num_frames. Value: (share of pixels with depth, their mean
+# depth m, mean colour RGB, the labels present, instances, camera position m).
 GOLDEN_FRAMES = {
-    (1, 160, 120, 30, True, 0): "9d77af033e53a50975211fd9",
-    (1, 160, 120, 30, True, 1): "ef72132396a167e026dbd611",
-    (2, 160, 120, 30, True, 0): "83f959eed5948ddfd8907844",
-    (2, 160, 120, 30, True, 1): "5df41c6937d43ddea35f1bfa",
-    (0, 320, 240, 10, False, 0): "5521e4442e2a4174a056f042",
-    (0, 640, 480, 8, True, 0): "bcd0f693018ece807b962d51",
+    (1, 160, 120, 30, True, 0): (0.8458, 2.3648, (92.92, 88.93, 83.43), [1, 2, 5, 7, 9, 11, 15, 16, 22], 12,
+                                 (0.899265, 2.221992, 1.42381)),
+    (1, 160, 120, 30, True, 1): (0.8441, 2.3698, (93.28, 89.22, 83.63), [1, 2, 5, 7, 9, 11, 15, 16, 22], 12,
+                                 (0.894111, 2.230177, 1.432559)),
+    (2, 160, 120, 30, True, 0): (0.9845, 1.4884, (48.21, 55.10, 56.28), [1, 2, 8, 29], 4, (2.416682, -1.317261, 1.016716)),
+    (2, 160, 120, 30, True, 1): (0.9835, 1.4989, (48.25, 55.20, 56.28), [1, 2, 8, 29], 4, (2.416871, -1.309553, 1.018217)),
+    (0, 320, 240, 10, False, 0): (1.0, 1.9379, (106.66, 88.19, 104.86), [1, 4, 9, 18, 32], 8, (-0.010879, -0.628894, 1.339359)),
+    (0, 640, 480, 8, True, 0): (0.8680, 1.8987, (106.66, 88.18, 104.86), [1, 4, 9, 18, 32], 8, (-0.010879, -0.628894, 1.339359)),
 }
 
 
-def _frame_hash(f) -> str:
-    h = hashlib.blake2b(digest_size=12)
-    for k in ("color", "depth", "labels", "instances", "pose"):
-        a = np.ascontiguousarray(getattr(f, k))
-        h.update(a.dtype.str.encode() + str(a.shape).encode() + a.tobytes())
-    return h.hexdigest()
+def _fingerprint(f) -> tuple:
+    depth = np.asarray(f.depth, np.float64)
+    valid = depth > 0
+    return (valid.mean(), depth[valid].mean(), np.asarray(f.color, np.float64).reshape(-1, 3).mean(0),
+            np.flatnonzero(np.bincount(np.asarray(f.labels).ravel())).tolist(), len(np.unique(f.instances)),
+            np.asarray(f.pose)[:3, 3])
 
 
-def test_frames_keep_their_bytes():
+def test_frames_keep_their_content():
     for (seed, w, h, n, noise, i), want in GOLDEN_FRAMES.items():
         seq = open_synthetic_sequence(SyntheticConfig(seed=seed, width=w, height=h, num_frames=n, noise=noise))
-        assert _frame_hash(seq[i]) == want, f"seed {seed} {w}x{h} noise={noise} frame {i}: bytes changed (bump tasks.synthetic.VERSION)"
+        share, depth, colour, labels, instances, position = _fingerprint(seq[i])
+        where = f"seed {seed} {w}x{h} noise={noise} frame {i} changed (bump tasks.synthetic.VERSION)"
+        assert abs(share - want[0]) < 2e-3 and abs(depth - want[1]) < 2e-3, where
+        assert np.allclose(colour, want[2], atol=0.3), where
+        assert labels == want[3] and instances == want[4], where
+        assert np.allclose(position, want[5], atol=1e-5), where
 
 
 def test_frame_does_not_depend_on_the_shading_split(monkeypatch):

@@ -42,7 +42,9 @@ def test_one_scene_overfit_with_colour():
 def test_geometry_alone_needs_the_constant_channel():
     s = toy_scene()
     grey = s.voxels.replace(torch.zeros_like(s.voxels.feats))  # colour carries nothing
-    acc, losses = fit_accuracy(grey, s.targets, 40, constant_input=True)
+    # 80 iterations, not 40: at 40 the fit is still climbing (0.94-0.95), and where it crosses 0.95
+    # moves with the CPU's float rounding (AVX-512 against AVX2 kernels); at 80 it is at 0.9996
+    acc, losses = fit_accuracy(grey, s.targets, 80, constant_input=True)
     assert acc >= 0.95
     # without it the zero input stays zero through every BatchNorm + ReLU: the network is dead
     # and predicts one class everywhere (the final layer's bias)
